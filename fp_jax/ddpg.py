@@ -1,0 +1,238 @@
+"""DDPG with state references (Sec. III, Algorithm 1): actor, critic, losses, one update.
+
+The behaviour policy is a_t = a_r,t + scale * (mu(s_bar_t) + N_t) (Eq. 9) with a_r,t the
+feedforward action and `scale` the env's correction range (metres, m/s). The actor outputs a
+normalised correction c = mu(s_bar) in [-1, 1]^act_dim (tanh).
+
+Critic parameterisation: Q(s_bar, c) takes the normalised correction c (actor output + noise),
+not the full action a. Because a_r,t is a function of the reference part s_r,t of s_bar, the map
+c -> a = a_r,t(s_bar) + scale * c is a fixed bijection for each s_bar, so Q_full(s_bar, a) and
+Q(s_bar, c) carry the same information and the policy gradient of Algorithm 1,
+grad_a Q_full(s_bar, a)|_{a = a_r + mu} * grad mu, equals grad_c Q(s_bar, c)|_{c = mu} * grad mu
+up to the constant factor 1/scale per action dimension. The critic then never has to learn the
+large, state-dependent feedforward part of the action.
+
+Hyperparameters that a sweep may vary are float leaves of `Hyper` (vmappable); learning rates
+enter by scaling Adam's direction, so they may be traced.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from typing import Sequence
+
+import flax.linen as nn
+import jax
+import jax.numpy as jnp
+import optax
+from flax import struct
+
+from fp_jax.replay import Transition
+
+
+@struct.dataclass
+class Hyper:
+    """Sweepable hyperparameters (all pytree leaves; `jax.vmap` over a grid of them works).
+
+    Defaults: the DDPG paper (Lillicrap et al. 2016) uses Adam with actor lr 1e-4, critic lr
+    1e-3, gamma 0.99, tau 0.001, OU theta 0.15 sigma 0.2, one update per env step and ~1e6
+    steps. Here the budget is ~10 episodes of ~10-20 steps (100-200 transitions), so:
+    - updates_per_step 8: squeeze more learning out of each (expensive, physical) env step;
+    - tau 0.02: with tau 0.001 the targets would move < 20% in the whole run (1 - 0.999^~1600);
+      0.02 lets them follow the critic within ~50 updates (a few env steps) yet still smooths;
+    - actor lr 1e-3 (10x): the actor must move within a few hundred updates;
+    - gamma 0.9: horizon ~10 steps = one episode; 0.99 on 10-step episodes makes the bootstrap
+      target mostly the critic's own (noisy) guess for little gain;
+    - theta 0.15, sigma 0.2 kept (dt 1 = one env step), in units of the correction range.
+    """
+
+    actor_lr: float = 1e-3
+    critic_lr: float = 1e-3
+    tau: float = 0.02
+    gamma: float = 0.9
+    sigma: float = 0.2
+    theta: float = 0.15
+    noise_dt: float = 1.0
+    updates_per_step: int = 8  # used up to TrainConfig.max_updates_per_step (static)
+
+
+@dataclasses.dataclass(frozen=True)
+class NetConfig:
+    """Network shapes (static). The DDPG paper uses 400-300 units; a few hundred transitions
+    only support a small net, so 64-64. final_init: half-width of the U[-w, w] init of the last
+    layers (DDPG paper: 3e-3), which makes mu(s) ~ 0 at the start (episode 1 ~ feedforward)."""
+
+    actor_hidden: tuple[int, ...] = (64, 64)
+    critic_hidden: tuple[int, ...] = (64, 64)
+    final_init: float = 3e-3
+    adam_b1: float = 0.9
+    adam_b2: float = 0.999
+    adam_eps: float = 1e-8
+
+
+def _uniform(scale: float):
+    def init(key, shape, dtype=jnp.float32):
+        return jax.random.uniform(key, shape, dtype, -scale, scale)
+
+    return init
+
+
+class Actor(nn.Module):
+    """mu(s_bar) -> normalised correction in [-1, 1]^act_dim."""
+
+    act_dim: int
+    hidden: Sequence[int]
+    final_init: float
+
+    @nn.compact
+    def __call__(self, obs):
+        h = obs
+        for width in self.hidden:
+            h = nn.relu(nn.Dense(width)(h))
+        out = nn.Dense(
+            self.act_dim, kernel_init=_uniform(self.final_init), bias_init=_uniform(self.final_init)
+        )(h)
+        return jnp.tanh(out)
+
+
+class Critic(nn.Module):
+    """Q(s_bar, c) -> scalar, c the normalised correction."""
+
+    hidden: Sequence[int]
+    final_init: float
+
+    @nn.compact
+    def __call__(self, obs, action):
+        h = jnp.concatenate([obs, action], axis=-1)
+        for width in self.hidden:
+            h = nn.relu(nn.Dense(width)(h))
+        q = nn.Dense(1, kernel_init=_uniform(self.final_init), bias_init=_uniform(self.final_init))(h)
+        return q[..., 0]
+
+
+@struct.dataclass
+class DDPGState:
+    """Parameters, target parameters and Adam states. `action_scale` (act_dim,) maps the
+    normalised correction to action units (metres, m/s). Networks and Adam moments' settings are
+    static fields."""
+
+    actor_params: dict
+    critic_params: dict
+    target_actor_params: dict
+    target_critic_params: dict
+    actor_opt: optax.OptState
+    critic_opt: optax.OptState
+    action_scale: jax.Array
+    step: jax.Array
+    actor: Actor = struct.field(pytree_node=False)
+    critic: Critic = struct.field(pytree_node=False)
+    net: NetConfig = struct.field(pytree_node=False)
+
+
+def _adam(net: NetConfig) -> optax.GradientTransformation:
+    # Adam's direction only; the (possibly traced) learning rate is applied in `_apply`.
+    return optax.scale_by_adam(b1=net.adam_b1, b2=net.adam_b2, eps=net.adam_eps)
+
+
+def init(
+    key: jax.Array,
+    obs_dim: int,
+    act_dim: int,
+    hyper: Hyper | None = None,
+    net: NetConfig = NetConfig(),
+    action_scale=None,
+) -> DDPGState:
+    """Fresh actor/critic (targets = copies), Adam states. `hyper` is accepted for a uniform
+    signature; nothing in the initial state depends on it."""
+    del hyper
+    if not (isinstance(obs_dim, int) and obs_dim >= 1 and isinstance(act_dim, int) and act_dim >= 1):
+        raise ValueError(f"ddpg.init: obs_dim and act_dim must be positive ints, got {obs_dim}, {act_dim}")
+    actor = Actor(act_dim=act_dim, hidden=tuple(net.actor_hidden), final_init=net.final_init)
+    critic = Critic(hidden=tuple(net.critic_hidden), final_init=net.final_init)
+    ka, kc = jax.random.split(key)
+    obs = jnp.zeros((obs_dim,), jnp.float32)
+    act = jnp.zeros((act_dim,), jnp.float32)
+    actor_params = actor.init(ka, obs)
+    critic_params = critic.init(kc, obs, act)
+    opt = _adam(net)
+    if action_scale is None:
+        action_scale = jnp.ones((act_dim,), jnp.float32)
+    action_scale = jnp.asarray(action_scale, jnp.float32)
+    if action_scale.shape != (act_dim,):
+        raise ValueError(f"ddpg.init: action_scale must have shape ({act_dim},), got {action_scale.shape}")
+    return DDPGState(
+        actor_params=actor_params,
+        critic_params=critic_params,
+        target_actor_params=actor_params,
+        target_critic_params=critic_params,
+        actor_opt=opt.init(actor_params),
+        critic_opt=opt.init(critic_params),
+        action_scale=action_scale,
+        step=jnp.int32(0),
+        actor=actor,
+        critic=critic,
+        net=net,
+    )
+
+
+def act_normalised(state: DDPGState, obs: jax.Array) -> jax.Array:
+    """Deterministic normalised correction mu(s_bar) in [-1, 1]^act_dim."""
+    return state.actor.apply(state.actor_params, obs)
+
+
+def policy_action(state: DDPGState, obs: jax.Array, feedforward: jax.Array) -> jax.Array:
+    """Deterministic full action a = a_r,t + scale * mu(s_bar) (Eq. 9 without noise), in action
+    units (metres, m/s). This is what the hardware loop calls with camera observations."""
+    return feedforward + state.action_scale * act_normalised(state, obs)
+
+
+def critic_loss(critic_params, state: DDPGState, batch: Transition, hyper: Hyper):
+    """Mean squared TD error (Eq. 6/7) with target networks:
+    y = r + gamma (1 - done) Q'(s', mu'(s')); returns (loss, mean Q)."""
+    next_c = state.actor.apply(state.target_actor_params, batch.next_obs)
+    q_next = state.critic.apply(state.target_critic_params, batch.next_obs, next_c)
+    done = batch.done.astype(q_next.dtype)
+    y = jax.lax.stop_gradient(batch.reward + hyper.gamma * (1.0 - done) * q_next)
+    q = state.critic.apply(critic_params, batch.obs, batch.action)
+    return jnp.mean((q - y) ** 2), jnp.mean(q)
+
+
+def actor_loss(actor_params, state: DDPGState, obs: jax.Array):
+    """-mean Q(s_bar, mu(s_bar)): its gradient is minus the policy gradient of Algorithm 1."""
+    c = state.actor.apply(actor_params, obs)
+    return -jnp.mean(state.critic.apply(state.critic_params, obs, c))
+
+
+def soft_update(target, online, tau):
+    """theta' <- tau theta + (1 - tau) theta', leaf by leaf."""
+    return jax.tree_util.tree_map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
+
+
+def _apply(opt, grads, opt_state, params, lr):
+    direction, opt_state = opt.update(grads, opt_state, params)
+    params = jax.tree_util.tree_map(lambda p, d: p - lr * d, params, direction)
+    return params, opt_state
+
+
+def update(state: DDPGState, batch: Transition, hyper: Hyper):
+    """One critic step, then one actor step against the updated critic, then the soft target
+    update (Algorithm 1's inner loop body). Returns (state, metrics)."""
+    opt = _adam(state.net)
+    (c_loss, q_mean), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
+        state.critic_params, state, batch, hyper
+    )
+    critic_params, critic_opt = _apply(opt, c_grads, state.critic_opt, state.critic_params, hyper.critic_lr)
+    state = state.replace(critic_params=critic_params, critic_opt=critic_opt)
+
+    a_loss, a_grads = jax.value_and_grad(actor_loss)(state.actor_params, state, batch.obs)
+    actor_params, actor_opt = _apply(opt, a_grads, state.actor_opt, state.actor_params, hyper.actor_lr)
+
+    state = state.replace(
+        actor_params=actor_params,
+        actor_opt=actor_opt,
+        target_actor_params=soft_update(state.target_actor_params, actor_params, hyper.tau),
+        target_critic_params=soft_update(state.target_critic_params, critic_params, hyper.tau),
+        step=state.step + 1,
+    )
+    metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": q_mean}
+    return state, metrics

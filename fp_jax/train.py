@@ -1,0 +1,224 @@
+"""A generic, end-to-end jitted DDPG-with-state-reference training loop (PureJaxRL make_train style).
+
+The env is a static, hashable object with pure methods (see README / issue 4):
+    env.obs_dim, env.act_dim, env.episode_length        static ints
+    env.reset(key, params) -> State                     State carries params
+    env.step(state, action) -> State                    full action (act_dim,), clipped inside
+    env.feedforward(state) -> (act_dim,)                a_r,t for the state's current step
+    env.action_scale -> (act_dim,)                      full = a_r,t + action_scale * normalised
+    State fields used here: obs (obs_dim,), reward (), done (), info (dict of arrays)
+An episode runs exactly env.episode_length steps (the env's `done` only stops bootstrapping).
+
+Structure: `train_step` = act (Eq. 9) + env.step + buffer insert + k DDPG updates; an episode is
+a `lax.scan` of train_steps after env.reset and an OU reset; a training is a `lax.scan` over
+episodes. `train(key, hyper, env_params)` is jittable and vmappable over all three arguments.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from fp_jax import ddpg, noise, replay
+from fp_jax.ddpg import DDPGState, Hyper, NetConfig, policy_action, update  # noqa: F401 (re-export)
+from fp_jax.replay import ReplayBuffer, Transition
+
+
+@dataclasses.dataclass(frozen=True)
+class TrainConfig:
+    """Static settings (shapes and loop lengths).
+
+    max_updates_per_step: static upper bound on DDPG updates per env step; the traced
+      `Hyper.updates_per_step` (clipped to it) masks the rest, so it can be swept.
+    warmup: no updates until the buffer holds max(warmup, batch_size) transitions.
+    eval_greedy: after each training episode, also run one noise-free episode with no learning
+      and report its rewards (`eval_*` metrics); costs one extra env rollout per episode.
+    record_final_info: keep env_state.info at the last step of every episode (for figures).
+    """
+
+    n_episodes: int = 10
+    max_updates_per_step: int = 8
+    batch_size: int = 32
+    buffer_capacity: int = 1024
+    warmup: int = 32
+    net: NetConfig = NetConfig()
+    eval_greedy: bool = False
+    record_final_info: bool = True
+
+    def __post_init__(self):
+        for name in ("n_episodes", "max_updates_per_step", "batch_size", "buffer_capacity"):
+            v = getattr(self, name)
+            if not (isinstance(v, int) and v >= 1):
+                raise ValueError(f"TrainConfig.{name} must be a positive int, got {v!r}")
+        if not (isinstance(self.warmup, int) and self.warmup >= 0):
+            raise ValueError(f"TrainConfig.warmup must be a non-negative int, got {self.warmup!r}")
+
+
+@struct.dataclass
+class TrainState:
+    """Everything a training carries between steps (Brax-style)."""
+
+    ddpg: DDPGState
+    buffer: ReplayBuffer
+    noise: noise.OUState
+    env_state: object
+    key: jax.Array
+    episode: jax.Array  # episodes completed, int32
+
+
+def make_learn(config: TrainConfig):
+    """Returns `learn(ddpg_state, buffer, key, hyper) -> (ddpg_state, metrics)`: up to
+    config.max_updates_per_step updates (hyper.updates_per_step of them) on batches sampled
+    from `buffer`, none while the buffer holds fewer than max(warmup, batch) transitions.
+    The hardware loop can call this between physical prints. Metrics are means over the
+    updates done (0 when none) plus `n_updates`."""
+    min_size = max(config.warmup, config.batch_size)
+
+    def learn(ddpg_state: DDPGState, buffer: ReplayBuffer, key: jax.Array, hyper: Hyper):
+        ready = buffer.size >= min_size
+        k_max = jnp.minimum(jnp.asarray(hyper.updates_per_step, jnp.int32), config.max_updates_per_step)
+
+        def body(carry, xs):
+            state, acc = carry
+            i, k = xs
+            batch = replay.sample(buffer, k, config.batch_size)
+            do = ready & (i < k_max)
+            new_state, m = jax.lax.cond(
+                do,
+                lambda s: update(s, batch, hyper),
+                lambda s: (s, {k: jnp.float32(0) for k in ("critic_loss", "actor_loss", "q_mean")}),
+                state,
+            )
+            m = jax.tree_util.tree_map(lambda v: jnp.asarray(v, jnp.float32), m)
+            acc = jax.tree_util.tree_map(lambda a, v: a + jnp.where(do, v, 0.0), acc, m)
+            return (new_state, acc), None
+
+        zero = {"critic_loss": jnp.float32(0), "actor_loss": jnp.float32(0), "q_mean": jnp.float32(0)}
+        xs = (jnp.arange(config.max_updates_per_step), jax.random.split(key, config.max_updates_per_step))
+        (ddpg_state, acc), _ = jax.lax.scan(body, (ddpg_state, zero), xs)
+        n = jnp.where(ready, k_max, 0)
+        metrics = jax.tree_util.tree_map(lambda a: a / jnp.maximum(n, 1), acc)
+        metrics["n_updates"] = n
+        return ddpg_state, metrics
+
+    return learn
+
+
+def make_train_step(config: TrainConfig, env, hyper: Hyper):
+    """Returns `train_step(train_state, key) -> (train_state, metrics)` for one env step."""
+    learn = make_learn(config)
+    scale = jnp.asarray(env.action_scale, jnp.float32)
+
+    def train_step(ts: TrainState, key: jax.Array):
+        k_noise, k_learn = jax.random.split(key)
+        s = ts.env_state
+        ff = env.feedforward(s)
+        ou = noise.step(ts.noise, k_noise, hyper.theta, hyper.sigma, hyper.noise_dt)
+        # The stored/critic action is the normalised correction actually commanded, kept in
+        # the actor's range [-1, 1] (the env may still clip the full action to its limits).
+        c = jnp.clip(ddpg.act_normalised(ts.ddpg, s.obs) + ou.x, -1.0, 1.0)
+        action = ff + scale * c
+        s_next = env.step(s, action)
+        tr = Transition(
+            obs=s.obs,
+            action=c,
+            reward=jnp.asarray(s_next.reward, jnp.float32),
+            next_obs=s_next.obs,
+            done=jnp.asarray(s_next.done, jnp.float32),
+        )
+        buffer = replay.add(ts.buffer, tr)
+        d, m = learn(ts.ddpg, buffer, k_learn, hyper)
+        ts = ts.replace(ddpg=d, buffer=buffer, noise=ou, env_state=s_next)
+        metrics = dict(m, reward=tr.reward, action=action, feedforward=ff, correction=c)
+        return ts, metrics
+
+    return train_step
+
+
+def _greedy_episode(env, ddpg_state: DDPGState, env_state):
+    """Noise-free rollout of the current policy; returns (rewards (L,), actions (L, act_dim),
+    final env state)."""
+
+    def body(s, _):
+        a = policy_action(ddpg_state, s.obs, env.feedforward(s))
+        s2 = env.step(s, a)
+        return s2, (jnp.asarray(s2.reward, jnp.float32), a)
+
+    s_final, (rewards, actions) = jax.lax.scan(body, env_state, None, length=env.episode_length)
+    return rewards, actions, s_final
+
+
+def make_train(config: TrainConfig, env):
+    """Returns `train(key, hyper, env_params) -> (TrainState, metrics)`, jittable end to end and
+    vmappable over key, hyper and env_params.
+
+    Metrics (leading axis n_episodes): reward_mean, reward_sum, rewards (L,), actions and
+    feedforward (L, act_dim) in action units, corrections (L, act_dim) normalised, critic_loss,
+    actor_loss, q_mean (means over the episode's updates), n_updates; with eval_greedy also
+    eval_reward_mean, eval_rewards, eval_actions; with record_final_info also final_info.
+    """
+    L = env.episode_length
+    if not (isinstance(L, int) and L >= 1):
+        raise ValueError(f"env.episode_length must be a positive int, got {L!r}")
+
+    def train(key: jax.Array, hyper: Hyper, env_params):
+        train_step = make_train_step(config, env, hyper)
+        k_init, k_env, k_run = jax.random.split(key, 3)
+        env_state = env.reset(k_env, env_params)
+        d = ddpg.init(k_init, env.obs_dim, env.act_dim, hyper, config.net, env.action_scale)
+        example = Transition(
+            obs=jnp.zeros((env.obs_dim,), jnp.float32),
+            action=jnp.zeros((env.act_dim,), jnp.float32),
+            reward=jnp.float32(0),
+            next_obs=jnp.zeros((env.obs_dim,), jnp.float32),
+            done=jnp.float32(0),
+        )
+        ts = TrainState(
+            ddpg=d,
+            buffer=replay.init(config.buffer_capacity, example),
+            noise=noise.init((env.act_dim,)),
+            env_state=env_state,
+            key=k_run,
+            episode=jnp.int32(0),
+        )
+
+        def episode(ts: TrainState, _):
+            key, k_reset, k_steps, k_eval = jax.random.split(ts.key, 4)
+            ts = ts.replace(
+                env_state=env.reset(k_reset, env_params),
+                noise=noise.init((env.act_dim,)),
+                key=key,
+            )
+            ts, m = jax.lax.scan(train_step, ts, jax.random.split(k_steps, L))
+            ts = ts.replace(episode=ts.episode + 1)
+            n_upd = jnp.sum(m["n_updates"])
+            w = m["n_updates"].astype(jnp.float32)
+
+            def per_update_mean(v):
+                return jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+            out = {
+                "reward_mean": jnp.mean(m["reward"]),
+                "reward_sum": jnp.sum(m["reward"]),
+                "rewards": m["reward"],
+                "actions": m["action"],
+                "feedforward": m["feedforward"],
+                "corrections": m["correction"],
+                "critic_loss": per_update_mean(m["critic_loss"]),
+                "actor_loss": per_update_mean(m["actor_loss"]),
+                "q_mean": per_update_mean(m["q_mean"]),
+                "n_updates": n_upd,
+            }
+            if config.record_final_info:
+                out["final_info"] = ts.env_state.info
+            if config.eval_greedy:
+                rewards, actions, _ = _greedy_episode(env, ts.ddpg, env.reset(k_eval, env_params))
+                out.update(eval_reward_mean=jnp.mean(rewards), eval_rewards=rewards, eval_actions=actions)
+            return ts, out
+
+        return jax.lax.scan(episode, ts, None, length=config.n_episodes)
+
+    return train
