@@ -1,0 +1,593 @@
+"""G-code drivers over a serial line (pyserial): a reliable line protocol, an `Arm` and an `Extruder`.
+
+`GcodeConnection` speaks the host side of the Marlin/RepRap line protocol with one line in
+flight: every line is sent as ``N<n> <command>*<checksum>`` (checksum = XOR of all bytes before
+the ``*``), after an ``M110 N0`` line-number reset at connect, and waits for ``ok``:
+
+- ``Resend: N`` / ``rs N``: resend from line N (Marlin follows a resend request with an ``ok`` that
+  belongs to the rejected line; it is swallowed), at most `max_resends` times per command;
+- ``Error:`` lines -> `FirmwareError`, except Marlin's line-number / checksum errors, which come
+  with a resend request and are recovered;
+- ``echo:busy: processing`` and temperature reports keep the wait alive;
+- silence past the timeout -> `SerialTimeout`; an undecodable line -> `FirmwareError` (garbled).
+
+After a failure the connection is marked unusable (the firmware's state is unknown) until
+`resync()`; `emergency_stop()` still works and never raises.
+
+`GcodeArm` / `GcodeExtruder` map the printing plane (x, z metres, m/s) onto firmware axes and units
+(`GcodeConfig`) and check every command with `safety` before any byte is sent.
+
+Extrusion (volume conservation): the extruder feeds filament of diameter d_f and a strand of the
+nozzle diameter d_n leaves the nozzle at the extrusion speed ve (m/s). During a move of duration
+t = distance / v the filament length fed is
+
+    E = ve * (pi d_n^2 / 4) / (pi d_f^2 / 4) * t = ve * (d_n / d_f)^2 * t      (metres),
+
+sent in firmware units as a relative E distance (``M83``) on the same ``G1`` line as the move.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import re
+import threading
+import time
+from collections import OrderedDict
+from typing import Sequence
+
+import serial
+
+from fp_jax.hardware.safety import (
+    FirmwareError,
+    HardwareError,
+    Limits,
+    SerialTimeout,
+    check_extrusion,
+    check_move,
+    check_temperature,
+)
+
+_POLL_S = 0.01  # serial read granularity, seconds
+_RESEND_RE = re.compile(r"^(?:resend:|rs)\s*n?:?\s*(\d+)", re.IGNORECASE)
+_RECOVERABLE_RE = re.compile(r"line\s*number|checksum", re.IGNORECASE)
+_TEMP_RE = re.compile(r"^(?:ok\s+)?T\d?:\s*-?\d", re.IGNORECASE)
+_M114_RE = re.compile(r"\b([XYZ]|E\d?):\s*(-?\d+(?:\.\d*)?(?:[eE][-+]?\d+)?)")
+
+
+def checksum(text: str) -> int:
+    """Marlin/RepRap line checksum: XOR of the ASCII bytes of `text` (the part before ``*``)."""
+    value = 0
+    for byte in text.encode("ascii"):
+        value ^= byte
+    return value
+
+
+def numbered_line(n: int, command: str) -> str:
+    """The wire form ``N<n> <command>*<checksum>`` (without the newline)."""
+    body = f"N{n} {command}"
+    return f"{body}*{checksum(body)}"
+
+
+def extrusion_length_m(
+    ve_m_s: float, duration_s: float, nozzle_diameter_m: float, filament_diameter_m: float
+) -> float:
+    """Filament length (metres) fed while a strand leaves the nozzle at ve_m_s for duration_s.
+
+    Volume conservation: filament area * E = nozzle area * ve * t.
+    """
+    return ve_m_s * (nozzle_diameter_m / filament_diameter_m) ** 2 * duration_s
+
+
+def parse_m114(reply: str | Sequence[str]) -> dict[str, float]:
+    """Axis positions from an M114 reply such as ``X:10.00 Y:0.00 Z:5.00 E:0.00 Count X:800 ...``.
+
+    Accepts one line or the list of lines `GcodeConnection.send` returns; the stepper counts after
+    ``Count`` are ignored. Raises `FirmwareError` when no line reports X and Z.
+    """
+    lines = [reply] if isinstance(reply, str) else list(reply)
+    for line in lines:
+        head = re.split(r"\bCount\b", line, maxsplit=1)[0]
+        found = {axis: float(value) for axis, value in _M114_RE.findall(head)}
+        if "X" in found and "Z" in found:
+            if "E" not in found:
+                for key in list(found):
+                    if key.startswith("E"):
+                        found["E"] = found[key]
+                        break
+            return found
+    raise FirmwareError(f"no position (X:.. Z:..) in the M114 reply: {lines!r}")
+
+
+def _clean_command(command: str) -> str:
+    if not isinstance(command, str):
+        raise ValueError(f"G-code command must be a str, got {type(command).__name__}")
+    cmd = command.split(";", 1)[0].strip()
+    if not cmd:
+        raise ValueError(f"empty G-code command: {command!r}")
+    if any(c in cmd for c in "\r\n*") or not cmd.isascii():
+        raise ValueError(f"G-code command must be one ASCII line without '*': {command!r}")
+    return cmd
+
+
+class GcodeConnection:
+    """Host side of the numbered, checksummed G-code line protocol (one line in flight).
+
+    Args:
+      port: anything `serial.serial_for_url` opens: a device path (``/dev/ttyUSB0``), a
+        pseudo-terminal path, ``loop://``, ``socket://host:port``.
+      baudrate: serial speed, bits/s.
+      timeout_s: longest silence (seconds) waited for a reply; busy / temperature lines restart it.
+      max_resends: resend requests tolerated per command before `FirmwareError`.
+      ok_after_resend: the firmware follows ``Resend:`` with an ``ok`` (Marlin does); it is then
+        swallowed and the resend goes out after it.
+      connect_delay_s: wait after opening before talking (boards that reset on open need ~2 s).
+      history: how many sent lines are kept for resends.
+    """
+
+    def __init__(
+        self,
+        port: str,
+        *,
+        baudrate: int = 250000,
+        timeout_s: float = 2.0,
+        max_resends: int = 5,
+        ok_after_resend: bool = True,
+        connect_delay_s: float = 0.0,
+        history: int = 64,
+    ):
+        if not timeout_s > 0:
+            raise ValueError(f"timeout_s must be > 0 s, got {timeout_s}")
+        if max_resends < 0:
+            raise ValueError(f"max_resends must be >= 0, got {max_resends}")
+        self.port = port
+        self.timeout_s = float(timeout_s)
+        self.max_resends = int(max_resends)
+        self.ok_after_resend = bool(ok_after_resend)
+        self.bytes_written = 0
+        self._history: OrderedDict[int, str] = OrderedDict()
+        self._history_size = max(int(history), 2)
+        self._buf = bytearray()
+        self._lock = threading.Lock()
+        self._next_n = 0
+        self._failure: str | None = None
+        try:
+            self._ser = serial.serial_for_url(
+                port, baudrate=baudrate, timeout=_POLL_S, write_timeout=self.timeout_s
+            )
+        except (serial.SerialException, OSError, ValueError) as e:
+            raise HardwareError(f"cannot open serial port {port!r}: {e}") from e
+        try:
+            if connect_delay_s > 0:
+                time.sleep(connect_delay_s)
+            self.resync()
+        except BaseException:
+            self.close()
+            raise
+
+    # -- context manager -------------------------------------------------------------------------
+    def __enter__(self) -> GcodeConnection:
+        return self
+
+    def __exit__(self, *exc) -> None:
+        self.close()
+
+    @property
+    def next_line_number(self) -> int:
+        """Line number the next `send` will use."""
+        return self._next_n
+
+    def resync(self) -> None:
+        """Drop pending input and reset the firmware's line counter (``N0 M110 N0``)."""
+        with self._lock:
+            self._failure = None
+            try:
+                self._ser.reset_input_buffer()
+            except (serial.SerialException, OSError) as e:
+                raise HardwareError(f"serial port {self.port!r} failed: {e}") from e
+            self._buf.clear()
+            self._history.clear()
+            self._next_n = 0
+            self._send_locked("M110 N0", self.timeout_s)
+
+    def send(self, command: str, timeout_s: float | None = None) -> list[str]:
+        """Send one command, wait for its ``ok``; return the reply lines that came before it.
+
+        `timeout_s` (default: the connection's) is the longest silence tolerated.
+        """
+        cmd = _clean_command(command)
+        timeout = self.timeout_s if timeout_s is None else float(timeout_s)
+        if not timeout > 0:
+            raise ValueError(f"timeout_s must be > 0 s, got {timeout_s}")
+        with self._lock:
+            if self._failure is not None:
+                raise HardwareError(
+                    f"connection {self.port!r} is unusable after an earlier failure "
+                    f"({self._failure}); call resync() first"
+                )
+            return self._send_locked(cmd, timeout)
+
+    def _send_locked(self, cmd: str, timeout: float) -> list[str]:
+        n = self._next_n
+        self._next_n += 1
+        self._history[n] = cmd
+        while len(self._history) > self._history_size:
+            self._history.popitem(last=False)
+        try:
+            self._write(numbered_line(n, cmd))
+            return self._await_ok(n, cmd, timeout)
+        except HardwareError as e:
+            self._failure = str(e)
+            raise
+
+    def _write(self, line: str) -> None:
+        data = line.encode("ascii") + b"\n"
+        try:
+            self._ser.write(data)
+            self._ser.flush()
+        except (serial.SerialException, OSError) as e:
+            raise HardwareError(f"writing to serial port {self.port!r} failed: {e}") from e
+        self.bytes_written += len(data)
+
+    def _readline(self, deadline: float) -> bytes | None:
+        """Next complete line (without line ending), or None at the deadline (monotonic s)."""
+        while True:
+            i = self._buf.find(b"\n")
+            if i >= 0:
+                line = bytes(self._buf[:i]).rstrip(b"\r")
+                del self._buf[: i + 1]
+                return line
+            if time.monotonic() >= deadline:
+                return None
+            try:
+                chunk = self._ser.read(max(1, self._ser.in_waiting))
+            except (serial.SerialException, OSError) as e:
+                raise HardwareError(f"reading serial port {self.port!r} failed: {e}") from e
+            self._buf.extend(chunk)
+
+    def _await_ok(self, n: int, cmd: str, timeout: float) -> list[str]:
+        where = f"line N{n} '{cmd}'"
+        info: list[str] = []
+        resends = 0
+        swallow = 0
+        pending_resend: int | None = None
+        deadline = time.monotonic() + timeout
+        while True:
+            raw = self._readline(deadline)
+            if raw is None:
+                extra = f" (waiting for the ok after a resend request of line {pending_resend})"
+                raise SerialTimeout(
+                    f"no reply from the firmware on {self.port!r} to {where} within "
+                    f"{timeout:g} s{extra if pending_resend is not None else ''}"
+                )
+            try:
+                text = raw.decode("ascii")
+            except UnicodeDecodeError:
+                text = None
+            if text is None or any(ord(c) < 32 and c != "\t" for c in text):
+                raise FirmwareError(f"garbled reply to {where}: {raw!r}")
+            text = text.strip()
+            if not text:
+                continue
+            low = text.lower()
+            if low == "ok" or (low.startswith("ok") and low[2] in " \t:"):
+                if swallow:
+                    swallow -= 1
+                    if pending_resend is not None:
+                        self._resend_from(pending_resend, n)
+                        pending_resend = None
+                    deadline = time.monotonic() + timeout
+                    continue
+                rest = text[2:].strip()
+                if _TEMP_RE.match(rest):
+                    info.append(rest)
+                return info
+            m = _RESEND_RE.match(text)
+            if m:
+                k = int(m.group(1))
+                resends += 1
+                if resends > self.max_resends:
+                    raise FirmwareError(
+                        f"firmware requested resends more than max_resends={self.max_resends} "
+                        f"times for {where} (last: line {k})"
+                    )
+                if k > n or k not in self._history:
+                    raise FirmwareError(
+                        f"firmware requested resend of line {k} while at {where}; that line "
+                        "is not in the send history"
+                    )
+                if self.ok_after_resend:
+                    swallow += 1
+                    pending_resend = k
+                else:
+                    self._resend_from(k, n)
+                deadline = time.monotonic() + timeout
+                continue
+            if low.startswith("error:") or low.startswith("!!"):
+                if _RECOVERABLE_RE.search(text):
+                    continue  # Marlin sends Resend: next
+                raise FirmwareError(f"firmware error after {where}: {text}")
+            if "unknown command" in low:
+                raise FirmwareError(f"firmware did not understand {where}: {text}")
+            if low.startswith("echo:busy") or low.startswith("busy:") or _TEMP_RE.match(text):
+                deadline = time.monotonic() + timeout
+                continue
+            info.append(text)
+
+    def _resend_from(self, k: int, n: int) -> None:
+        for i in range(k, n + 1):
+            self._write(numbered_line(i, self._history[i]))
+
+    def emergency_stop(self, commands: Sequence[str], drain_s: float = 0.1) -> bool:
+        """Write `commands` as plain (unnumbered) lines, best effort; never raises.
+
+        Used while handling another failure: it neither waits for ``ok`` nor checks replies (it
+        only drains input for `drain_s` seconds). Returns True when every line was written.
+        """
+        got_lock = False
+        ok = True
+        try:
+            got_lock = self._lock.acquire(timeout=max(drain_s, 0.05))
+            for command in commands:
+                try:
+                    self._ser.write(_clean_command(command).encode("ascii") + b"\n")
+                    self._ser.flush()
+                except Exception:  # noqa: BLE001 - must not raise while handling a failure
+                    ok = False
+            end = time.monotonic() + max(drain_s, 0.0)
+            while time.monotonic() < end:
+                try:
+                    self._ser.read(max(1, self._ser.in_waiting))
+                except Exception:  # noqa: BLE001
+                    break
+            self._buf.clear()
+            self._failure = self._failure or "emergency stop"
+        except Exception:  # noqa: BLE001
+            ok = False
+        finally:
+            if got_lock:
+                self._lock.release()
+        return ok
+
+    def close(self) -> None:
+        """Close the port. Never raises."""
+        try:
+            self._ser.close()
+        except Exception:  # noqa: BLE001
+            pass
+
+
+@dataclasses.dataclass(frozen=True)
+class GcodeConfig:
+    """Mapping of the printing plane onto the firmware, and the extruder geometry.
+
+    A firmware coordinate is ``offset + sign * value_m * units_per_m`` on the named axis.
+
+    Attributes:
+      x_axis, z_axis: firmware axis letters ("X", "Y" or "Z") for printing x and z.
+      x_sign, z_sign: +1 or -1, direction of the firmware axis relative to printing x / z.
+      x_offset, z_offset: firmware coordinate (firmware units) of printing x = 0 / z = 0.
+      units_per_m: firmware length units per metre (1000 for mm, the G21 default; 1 for metres).
+      decimals: digits after the decimal point on the wire.
+      nozzle_diameter_m, filament_diameter_m: for the E computation (1.75 mm PLA in the paper).
+      setup_commands: sent once by `GcodeArm.setup` (mm units, absolute XYZ, relative E).
+      home_command: homing G-code.
+      home_timeout_s, heat_timeout_s: longest silence tolerated during homing / M109 heating.
+      arm_stop_commands: emergency halt of motion (M410 quickstop).
+      extruder_stop_commands: emergency stop of the extruder (break heat wait, heater off).
+    """
+
+    x_axis: str = "X"
+    z_axis: str = "Z"
+    x_sign: float = 1.0
+    z_sign: float = 1.0
+    x_offset: float = 0.0
+    z_offset: float = 0.0
+    units_per_m: float = 1000.0
+    decimals: int = 4
+    nozzle_diameter_m: float = 0.4e-3
+    filament_diameter_m: float = 1.75e-3
+    setup_commands: tuple[str, ...] = ("G21", "G90", "M83")
+    home_command: str = "G28"
+    home_timeout_s: float = 30.0
+    heat_timeout_s: float = 30.0
+    arm_stop_commands: tuple[str, ...] = ("M410",)
+    extruder_stop_commands: tuple[str, ...] = ("M108", "M104 S0")
+
+    def __post_init__(self):
+        axes = ("X", "Y", "Z")
+        if self.x_axis not in axes or self.z_axis not in axes or self.x_axis == self.z_axis:
+            raise ValueError(
+                f"x_axis={self.x_axis!r} and z_axis={self.z_axis!r} must be two different "
+                "firmware axes among X, Y, Z"
+            )
+        for name in ("x_sign", "z_sign"):
+            if getattr(self, name) not in (1.0, -1.0):
+                raise ValueError(f"{name} must be +1 or -1, got {getattr(self, name)}")
+        for name in ("units_per_m", "nozzle_diameter_m", "filament_diameter_m"):
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise ValueError(f"{name} must be a finite number > 0, got {value}")
+        for name in ("x_offset", "z_offset"):
+            if not math.isfinite(getattr(self, name)):
+                raise ValueError(f"{name} must be finite, got {getattr(self, name)}")
+        if not 0 <= self.decimals <= 8:
+            raise ValueError(f"decimals must be in [0, 8], got {self.decimals}")
+
+    def to_firmware(self, x_m: float, z_m: float) -> tuple[float, float]:
+        """Printing-plane metres -> firmware coordinates on (x_axis, z_axis)."""
+        return (
+            self.x_offset + self.x_sign * x_m * self.units_per_m,
+            self.z_offset + self.z_sign * z_m * self.units_per_m,
+        )
+
+    def from_firmware(self, fx: float, fz: float) -> tuple[float, float]:
+        """Firmware coordinates on (x_axis, z_axis) -> printing-plane metres."""
+        return (
+            (fx - self.x_offset) / (self.x_sign * self.units_per_m),
+            (fz - self.z_offset) / (self.z_sign * self.units_per_m),
+        )
+
+    def feedrate(self, v_m_s: float) -> float:
+        """Speed m/s -> G-code feed rate F in firmware units per minute."""
+        return v_m_s * self.units_per_m * 60.0
+
+
+class GcodeExtruder:
+    """`Extruder` over G-code: M104/M109 heating; the extrusion speed is fed during arm moves.
+
+    `extrude(ve)` sends nothing by itself: G-code extrudes only within moves, so the attached
+    `GcodeArm` adds the matching E distance to every ``G1`` (see the module docstring);
+    `extrude_for` feeds filament with the nozzle standing still (priming).
+    """
+
+    def __init__(self, conn: GcodeConnection, config: GcodeConfig, limits: Limits):
+        self.conn = conn
+        self.config = config
+        self.limits = limits
+        self._ve = 0.0
+
+    @property
+    def ve_m_s(self) -> float:
+        """Current extrusion speed, m/s of strand leaving the nozzle (0 when not extruding)."""
+        return self._ve
+
+    def heat(self, temp_c: float, wait: bool = True) -> None:
+        """``M109 S<t>`` (wait until reached) or ``M104 S<t>``; temperature in deg C."""
+        t = check_temperature(self.limits, temp_c)
+        if wait:
+            self.conn.send(f"M109 S{t:.1f}", timeout_s=max(self.config.heat_timeout_s,
+                                                           self.conn.timeout_s))
+        else:
+            self.conn.send(f"M104 S{t:.1f}")
+
+    def extrude(self, ve_m_s: float) -> None:
+        """Set the extrusion speed in m/s (0 pauses) for the following moves."""
+        self._ve = check_extrusion(self.limits, ve_m_s)
+
+    def extrude_for(self, duration_s: float) -> None:
+        """Feed filament at the current ve for duration_s seconds without moving; blocks."""
+        d = float(duration_s)
+        if not (math.isfinite(d) and d > 0):
+            raise ValueError(f"duration_s must be finite and > 0 s, got {duration_s}")
+        if self._ve <= 0:
+            raise ValueError("extrude_for needs an extrusion speed > 0: call extrude(ve) first")
+        cfg = self.config
+        e = extrusion_length_m(self._ve, d, cfg.nozzle_diameter_m, cfg.filament_diameter_m)
+        e_fw = e * cfg.units_per_m
+        f = e_fw / d * 60.0
+        self.conn.send(f"G1 E{e_fw:.{max(cfg.decimals, 5)}f} F{f:.{cfg.decimals}f}")
+        self.conn.send("M400", timeout_s=self.conn.timeout_s + d)
+
+    def stop(self) -> None:
+        """Stop extruding and switch the heater off, best effort; never raises."""
+        self._ve = 0.0
+        self.conn.emergency_stop(self.config.extruder_stop_commands)
+
+
+class GcodeArm:
+    """`Arm` over G-code: ``G1`` moves (with E from the extruder's ve), ``M400``, ``M114``, ``G28``.
+
+    Every move passes `safety.check_move` before any byte is sent.
+    """
+
+    def __init__(
+        self,
+        conn: GcodeConnection,
+        config: GcodeConfig,
+        limits: Limits,
+        extruder: GcodeExtruder | None = None,
+    ):
+        self.conn = conn
+        self.config = config
+        self.limits = limits
+        self.extruder = extruder
+        self._at: tuple[float, float] | None = None  # last commanded tip position, metres
+
+    def setup(self) -> None:
+        """Send `config.setup_commands` (units, absolute XYZ, relative E)."""
+        for command in self.config.setup_commands:
+            self.conn.send(command)
+
+    def move_line(self, x_m: float, z_m: float, v_m_s: float) -> tuple[str, float]:
+        """The checked ``G1`` line for a move from the current position, and its duration (s).
+
+        Queries the position (M114) first when it is not known yet.
+        """
+        x, z, v = check_move(self.limits, x_m, z_m, v_m_s)
+        x0, z0 = self._at if self._at is not None else self.position()
+        duration = math.hypot(x - x0, z - z0) / v
+        cfg = self.config
+        fx, fz = cfg.to_firmware(x, z)
+        d = cfg.decimals
+        words = ["G1", f"{cfg.x_axis}{fx:.{d}f}", f"{cfg.z_axis}{fz:.{d}f}"]
+        ve = self.extruder.ve_m_s if self.extruder is not None else 0.0
+        if ve > 0 and duration > 0:
+            e = extrusion_length_m(ve, duration, cfg.nozzle_diameter_m, cfg.filament_diameter_m)
+            words.append(f"E{e * cfg.units_per_m:.{max(d, 5)}f}")
+        words.append(f"F{cfg.feedrate(v):.{d}f}")
+        return " ".join(words), duration
+
+    def move_to(self, x_m: float, z_m: float, v_m_s: float) -> None:
+        """Straight move of the tip to (x_m, z_m) metres at v_m_s m/s; blocks until done (M400)."""
+        line, duration = self.move_line(x_m, z_m, v_m_s)
+        self.conn.send(line)
+        self.conn.send("M400", timeout_s=self.conn.timeout_s + duration)
+        self._at = (float(x_m), float(z_m))
+
+    def home(self) -> None:
+        """Home (``G28`` by default) and forget the commanded position."""
+        self._at = None
+        self.conn.send(
+            self.config.home_command, timeout_s=max(self.config.home_timeout_s,
+                                                    self.conn.timeout_s)
+        )
+
+    def position(self) -> tuple[float, float]:
+        """Tip position (x_m, z_m) metres from ``M114`` (after pending moves, ``M400``)."""
+        self.conn.send("M400")
+        pos = parse_m114(self.conn.send("M114"))
+        cfg = self.config
+        for axis in (cfg.x_axis, cfg.z_axis):
+            if axis not in pos:
+                raise FirmwareError(f"M114 reply has no {axis} position: {pos}")
+        self._at = cfg.from_firmware(pos[cfg.x_axis], pos[cfg.z_axis])
+        return self._at
+
+    def stop(self) -> None:
+        """Quick-stop all motion, best effort; never raises."""
+        self._at = None
+        self.conn.emergency_stop(self.config.arm_stop_commands)
+
+
+@dataclasses.dataclass
+class GcodeRig:
+    """An opened connection with its arm and extruder sharing it."""
+
+    conn: GcodeConnection
+    arm: GcodeArm
+    extruder: GcodeExtruder
+
+    def stop(self) -> None:
+        """Emergency stop of extruder and arm; never raises."""
+        self.extruder.stop()
+        self.arm.stop()
+
+    def close(self) -> None:
+        """Close the serial port; never raises."""
+        self.conn.close()
+
+
+def open_gcode_rig(
+    port: str, config: GcodeConfig = GcodeConfig(), limits: Limits = Limits(), **serial_kw
+) -> GcodeRig:
+    """Open `port`, reset line numbers, send the setup commands; `serial_kw` go to the connection."""
+    conn = GcodeConnection(port, **serial_kw)
+    try:
+        extruder = GcodeExtruder(conn, config, limits)
+        arm = GcodeArm(conn, config, limits, extruder)
+        arm.setup()
+    except BaseException:
+        conn.close()
+        raise
+    return GcodeRig(conn, arm, extruder)

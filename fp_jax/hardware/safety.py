@@ -1,0 +1,149 @@
+"""Workspace and speed limits checked before any hardware command, and the hardware exceptions.
+
+The learner clips its actions to the limits (`clip_action`, jittable); the wire side only ever
+*refuses* (`check_move`, `check_temperature`, `check_extrusion`): a command outside the limits
+raises `UnsafeCommand` before a byte is sent and is never clamped silently.
+
+Units: positions in metres in the printing plane (x horizontal, z vertical), speeds in m/s,
+temperatures in degrees Celsius.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax.numpy as jnp
+
+
+class HardwareError(Exception):
+    """Base class of every failure of the rig: the loop stops the extruder and arm on it."""
+
+
+class UnsafeCommand(HardwareError, ValueError):
+    """A command outside the workspace box, speed or temperature limits, or not finite."""
+
+
+class SerialTimeout(HardwareError, TimeoutError):
+    """The firmware stayed silent past the timeout (no `ok`, no `busy`)."""
+
+
+class FirmwareError(HardwareError):
+    """The firmware answered `Error:...`, a garbled line, or resend requests past the retry bound."""
+
+
+class CameraError(HardwareError):
+    """The camera cannot be opened, stopped delivering frames, or delivers blank frames."""
+
+
+@dataclasses.dataclass(frozen=True)
+class Limits:
+    """Safe envelope of the rig (frozen, hashable: usable as a static argument of `jax.jit`).
+
+    Attributes:
+      x_min_m, x_max_m, z_min_m, z_max_m: workspace box of the nozzle tip in the printing plane,
+        metres, bounds inclusive.
+      v_min_m_s, v_max_m_s: allowed nozzle speed, m/s; `v_min_m_s > 0` because a move at zero
+        speed never ends. The extrusion speed ve is allowed in [0, v_max_m_s].
+      temp_max_c: highest heater set point, degrees Celsius.
+    """
+
+    x_min_m: float = -0.10
+    x_max_m: float = 0.10
+    z_min_m: float = 0.0
+    z_max_m: float = 0.15
+    v_min_m_s: float = 1e-4
+    v_max_m_s: float = 0.05
+    temp_max_c: float = 250.0
+
+    def __post_init__(self):
+        for field in dataclasses.fields(self):
+            value = getattr(self, field.name)
+            if not isinstance(value, (int, float)) or not math.isfinite(value):
+                raise ValueError(f"Limits.{field.name} must be a finite number, got {value!r}")
+        if not self.x_min_m < self.x_max_m:
+            raise ValueError(f"Limits: x_min_m={self.x_min_m} must be < x_max_m={self.x_max_m}")
+        if not self.z_min_m < self.z_max_m:
+            raise ValueError(f"Limits: z_min_m={self.z_min_m} must be < z_max_m={self.z_max_m}")
+        if not self.v_min_m_s > 0:
+            raise ValueError(f"Limits: v_min_m_s={self.v_min_m_s} must be > 0 m/s")
+        if not self.v_min_m_s <= self.v_max_m_s:
+            raise ValueError(
+                f"Limits: v_min_m_s={self.v_min_m_s} must be <= v_max_m_s={self.v_max_m_s}"
+            )
+        if not self.temp_max_c > 0:
+            raise ValueError(f"Limits: temp_max_c={self.temp_max_c} must be > 0 deg C")
+
+
+def _finite(name: str, value) -> float:
+    try:
+        f = float(value)
+    except (TypeError, ValueError) as e:
+        raise UnsafeCommand(f"{name}={value!r} is not a number") from e
+    if not math.isfinite(f):
+        raise UnsafeCommand(f"{name}={f} is not finite (NaN or inf); command refused")
+    return f
+
+
+def check_move(limits: Limits, x, z, v) -> tuple[float, float, float]:
+    """Refuse a move of the nozzle tip to (x, z) metres at speed v m/s outside `limits`.
+
+    Returns the three values as Python floats when the move is safe; raises `UnsafeCommand` with a
+    message naming the offending value otherwise. Never clamps.
+    """
+    x = _finite("x", x)
+    z = _finite("z", z)
+    v = _finite("v", v)
+    if not limits.x_min_m <= x <= limits.x_max_m:
+        raise UnsafeCommand(
+            f"x={x:.6g} m is outside the workspace [{limits.x_min_m}, {limits.x_max_m}] m; "
+            "move refused"
+        )
+    if not limits.z_min_m <= z <= limits.z_max_m:
+        raise UnsafeCommand(
+            f"z={z:.6g} m is outside the workspace [{limits.z_min_m}, {limits.z_max_m}] m; "
+            "move refused"
+        )
+    if v <= 0:
+        raise UnsafeCommand(f"speed v={v:.6g} m/s must be > 0; move refused")
+    if not limits.v_min_m_s <= v <= limits.v_max_m_s:
+        raise UnsafeCommand(
+            f"speed v={v:.6g} m/s is outside [{limits.v_min_m_s}, {limits.v_max_m_s}] m/s; "
+            "move refused"
+        )
+    return x, z, v
+
+
+def check_temperature(limits: Limits, temp_c) -> float:
+    """Refuse a heater set point that is not finite, negative or above `limits.temp_max_c`."""
+    t = _finite("temperature", temp_c)
+    if not 0.0 <= t <= limits.temp_max_c:
+        raise UnsafeCommand(
+            f"temperature {t:.6g} deg C is outside [0, {limits.temp_max_c}] deg C; refused"
+        )
+    return t
+
+
+def check_extrusion(limits: Limits, ve_m_s) -> float:
+    """Refuse an extrusion speed (strand length leaving the nozzle per second, m/s) outside
+    [0, limits.v_max_m_s] or not finite."""
+    ve = _finite("extrusion speed ve", ve_m_s)
+    if not 0.0 <= ve <= limits.v_max_m_s:
+        raise UnsafeCommand(
+            f"extrusion speed ve={ve:.6g} m/s is outside [0, {limits.v_max_m_s}] m/s; refused"
+        )
+    return ve
+
+
+def clip_action(limits: Limits, action: jnp.ndarray) -> jnp.ndarray:
+    """Clip actions [..., (x_m, z_m, v_m_s)] into the box and speed range (jittable, vmappable).
+
+    This is the learner-side clip done *before* a command reaches a driver; NaN stays NaN so that
+    `check_move` still refuses it. Pass `limits` as a static argument or close over it.
+    """
+    action = jnp.asarray(action)
+    if action.shape[-1:] != (3,):
+        raise ValueError(f"action must have a last axis of size 3 (x, z, v), got {action.shape}")
+    lo = jnp.array([limits.x_min_m, limits.z_min_m, limits.v_min_m_s], action.dtype)
+    hi = jnp.array([limits.x_max_m, limits.z_max_m, limits.v_max_m_s], action.dtype)
+    return jnp.clip(action, lo, hi)
