@@ -14,6 +14,7 @@ import dataclasses
 import math
 
 import jax.numpy as jnp
+import numpy as np
 
 
 class HardwareError(Exception):
@@ -96,19 +97,19 @@ def check_move(limits: Limits, x, z, v) -> tuple[float, float, float]:
     v = _finite("v", v)
     if not limits.x_min_m <= x <= limits.x_max_m:
         raise UnsafeCommand(
-            f"x={x:.6g} m is outside the workspace [{limits.x_min_m}, {limits.x_max_m}] m; "
+            f"x={x!r} m is outside the workspace [{limits.x_min_m}, {limits.x_max_m}] m; "
             "move refused"
         )
     if not limits.z_min_m <= z <= limits.z_max_m:
         raise UnsafeCommand(
-            f"z={z:.6g} m is outside the workspace [{limits.z_min_m}, {limits.z_max_m}] m; "
+            f"z={z!r} m is outside the workspace [{limits.z_min_m}, {limits.z_max_m}] m; "
             "move refused"
         )
     if v <= 0:
-        raise UnsafeCommand(f"speed v={v:.6g} m/s must be > 0; move refused")
+        raise UnsafeCommand(f"speed v={v!r} m/s must be > 0; move refused")
     if not limits.v_min_m_s <= v <= limits.v_max_m_s:
         raise UnsafeCommand(
-            f"speed v={v:.6g} m/s is outside [{limits.v_min_m_s}, {limits.v_max_m_s}] m/s; "
+            f"speed v={v!r} m/s is outside [{limits.v_min_m_s}, {limits.v_max_m_s}] m/s; "
             "move refused"
         )
     return x, z, v
@@ -138,12 +139,20 @@ def check_extrusion(limits: Limits, ve_m_s) -> float:
 def clip_action(limits: Limits, action: jnp.ndarray) -> jnp.ndarray:
     """Clip actions [..., (x_m, z_m, v_m_s)] into the box and speed range (jittable, vmappable).
 
-    This is the learner-side clip done *before* a command reaches a driver; NaN stays NaN so that
-    `check_move` still refuses it. Pass `limits` as a static argument or close over it.
+    This is the learner-side clip done *before* a command reaches a driver; every clipped finite
+    action passes `check_move` (bounds are rounded inward in the action's precision), NaN stays
+    NaN so that `check_move` still refuses it. Pass `limits` as a static argument or close over it.
     """
     action = jnp.asarray(action)
     if action.shape[-1:] != (3,):
         raise ValueError(f"action must have a last axis of size 3 (x, z, v), got {action.shape}")
-    lo = jnp.array([limits.x_min_m, limits.z_min_m, limits.v_min_m_s], action.dtype)
-    hi = jnp.array([limits.x_max_m, limits.z_max_m, limits.v_max_m_s], action.dtype)
-    return jnp.clip(action, lo, hi)
+    dtype = np.dtype(action.dtype) if jnp.issubdtype(action.dtype, jnp.floating) else np.float32
+    lo = np.array([limits.x_min_m, limits.z_min_m, limits.v_min_m_s], dtype)
+    hi = np.array([limits.x_max_m, limits.z_max_m, limits.v_max_m_s], dtype)
+    # Round the bounds inward in the action's precision, so that a clipped float32 action is
+    # never a hair outside the float64 limits that `check_move` enforces exactly.
+    lo = np.where(lo.astype(np.float64) < [limits.x_min_m, limits.z_min_m, limits.v_min_m_s],
+                  np.nextafter(lo, np.array(np.inf, dtype)), lo)
+    hi = np.where(hi.astype(np.float64) > [limits.x_max_m, limits.z_max_m, limits.v_max_m_s],
+                  np.nextafter(hi, np.array(-np.inf, dtype)), hi)
+    return jnp.clip(action.astype(dtype), jnp.asarray(lo), jnp.asarray(hi))
