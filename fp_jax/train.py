@@ -40,7 +40,7 @@ class TrainConfig:
     """
 
     n_episodes: int = 10
-    max_updates_per_step: int = 8
+    max_updates_per_step: int = 16
     batch_size: int = 32
     buffer_capacity: int = 1024
     warmup: int = 32
