@@ -1,4 +1,4 @@
-"""The fixed camera through OpenCV (`cv2.VideoCapture`), cropped to the 200 x 200 region of the paper.
+"""The fixed camera through OpenCV (`cv2.VideoCapture`), cropped to the paper's 200 x 200 region.
 
 `OpenCVCamera` opens a device index, a file or a stream URL, reads each frame in a helper thread
 so that a hung device becomes a `CameraError` after `read_timeout_s` instead of blocking the loop,
@@ -74,7 +74,9 @@ class OpenCVCamera:
     ):
         if crop is not None:
             if len(crop) != 4 or min(int(c) for c in crop[2:]) <= 0 or min(crop[:2]) < 0:
-                raise ValueError(f"crop must be (u0 >= 0, v0 >= 0, width > 0, height > 0), got {crop}")
+                raise ValueError(
+                    f"crop must be (u0 >= 0, v0 >= 0, width > 0, height > 0), got {crop}"
+                )
         if not read_timeout_s > 0:
             raise ValueError(f"read_timeout_s must be > 0 s, got {read_timeout_s}")
         if retries < 1:

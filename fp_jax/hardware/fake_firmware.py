@@ -1,4 +1,4 @@
-"""A Marlin-like firmware simulator on a pseudo-terminal, for tests and dry runs of the G-code drivers.
+"""A Marlin-like firmware simulator on a pseudo-terminal, for tests and dry runs of G-code drivers.
 
 `FakeMarlin` opens a pseudo-terminal (`pty.openpty`), answers on the master end from a thread and
 gives the slave's path to the host, which opens it like a real port (pyserial). It follows
@@ -387,3 +387,25 @@ class FakeMarlin:
             if self.time_scale > 0:
                 time.sleep(self.time_scale)
             emit(self._temp_report())
+
+
+def main() -> None:
+    """Dry run: serve a FakeMarlin until Ctrl-C and print the port to point the G-code rig at."""
+    import argparse
+
+    parser = argparse.ArgumentParser(description=main.__doc__)
+    parser.add_argument("--time-scale", type=float, default=1.0,
+                        help="real seconds per simulated second (0 = instant)")
+    args = parser.parse_args()
+    with FakeMarlin(time_scale=args.time_scale, busy_interval_s=2.0) as fw:
+        print(f"FakeMarlin listening on {fw.port} (Ctrl-C to stop)", flush=True)
+        try:
+            while True:
+                time.sleep(1.0)
+        except KeyboardInterrupt:
+            pass
+        print(f"received {len(fw.received)} lines, executed {len(fw.executed)} commands")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,4 +1,4 @@
-"""G-code drivers over a serial line (pyserial): a reliable line protocol, an `Arm` and an `Extruder`.
+"""G-code drivers over a serial line (pyserial): the line protocol, an `Arm` and an `Extruder`.
 
 `GcodeConnection` speaks the host side of the Marlin/RepRap line protocol with one line in
 flight: every line is sent as ``N<n> <command>*<checksum>`` (checksum = XOR of all bytes before
@@ -480,7 +480,11 @@ class GcodeExtruder:
         self.conn.send("M400", timeout_s=self.conn.timeout_s + d)
 
     def stop(self) -> None:
-        """Stop extruding and switch the heater off, best effort; never raises."""
+        """Stop extruding and switch the heater off, best effort; never raises.
+
+        The firmware's replies are not awaited, so the connection then needs `resync()` before
+        further commands. To pause extrusion and keep the heat, use `extrude(0.0)`.
+        """
         self._ve = 0.0
         self.conn.emergency_stop(self.config.extruder_stop_commands)
 
@@ -555,7 +559,7 @@ class GcodeArm:
         return self._at
 
     def stop(self) -> None:
-        """Quick-stop all motion, best effort; never raises."""
+        """Quick-stop all motion (M410), best effort; never raises. Then `conn.resync()` needed."""
         self._at = None
         self.conn.emergency_stop(self.config.arm_stop_commands)
 
@@ -581,7 +585,7 @@ class GcodeRig:
 def open_gcode_rig(
     port: str, config: GcodeConfig = GcodeConfig(), limits: Limits = Limits(), **serial_kw
 ) -> GcodeRig:
-    """Open `port`, reset line numbers, send the setup commands; `serial_kw` go to the connection."""
+    """Open `port`, reset line numbers, send the setup commands (`serial_kw`: connection args)."""
     conn = GcodeConnection(port, **serial_kw)
     try:
         extruder = GcodeExtruder(conn, config, limits)

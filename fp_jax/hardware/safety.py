@@ -30,7 +30,7 @@ class SerialTimeout(HardwareError, TimeoutError):
 
 
 class FirmwareError(HardwareError):
-    """The firmware answered `Error:...`, a garbled line, or resend requests past the retry bound."""
+    """The firmware answered `Error:...` or a garbled line, or resent past the retry bound."""
 
 
 class CameraError(HardwareError):
