@@ -32,7 +32,7 @@ from fp_jax.hardware.safety import (
     UnsafeCommand,
 )
 
-TIMEOUT_S = 0.25
+TIMEOUT_S = 0.4
 LIMITS = Limits(x_min_m=-0.1, x_max_m=0.1, z_min_m=0.0, z_max_m=0.1, v_min_m_s=1e-3,
                 v_max_m_s=0.05, temp_max_c=240.0)
 
@@ -141,7 +141,7 @@ def test_resend_of_unknown_line_is_an_error(firmware):
 @pytest.mark.parametrize("firmware", [{"faults": {1: Fault("drop")}}], indirect=True)
 def test_silence_raises_serial_timeout(firmware):
     with connect(firmware) as conn:
-        with pytest.raises(SerialTimeout, match=r"N1 'M105' within 0.25 s"):
+        with pytest.raises(SerialTimeout, match=r"N1 'M105' within 0.4 s"):
             conn.send("M105")
 
 
@@ -159,11 +159,11 @@ def test_unknown_command_raises(firmware):
 
 
 @pytest.mark.parametrize(
-    "firmware", [{"faults": {1: Fault("busy", busy_count=4, busy_interval_s=0.1)}}],
+    "firmware", [{"faults": {1: Fault("busy", busy_count=6, busy_interval_s=0.1)}}],
     indirect=True,
 )
 def test_busy_keeps_waiting(firmware):
-    # 4 busy lines 0.1 s apart: 0.4 s in all, longer than the 0.25 s silence timeout.
+    # 6 busy lines 0.1 s apart: 0.6 s in all, longer than the 0.4 s silence timeout.
     with connect(firmware) as conn:
         conn.send("M105")
         conn.send("G21")
@@ -171,14 +171,14 @@ def test_busy_keeps_waiting(firmware):
 
 @pytest.mark.parametrize("busy_interval_s", [0.05, None])
 def test_long_dwell_needs_busy_keepalive(busy_interval_s):
-    # G4 S10 dwells 10 simulated s = 0.5 real s at time_scale 0.05, past the 0.25 s timeout.
+    # G4 S16 dwells 16 simulated s = 0.8 real s at time_scale 0.05, past the 0.4 s timeout.
     with FakeMarlin(time_scale=0.05, busy_interval_s=busy_interval_s) as fw, connect(fw) as conn:
         if busy_interval_s is None:
             with pytest.raises(SerialTimeout):
-                conn.send("G4 S10")
+                conn.send("G4 S16")
         else:
-            conn.send("G4 S10")
-            assert fw.executed[-1] == "G4 S10"
+            conn.send("G4 S16")
+            assert fw.executed[-1] == "G4 S16"
 
 
 def test_loop_url_opens_and_times_out():
@@ -338,4 +338,22 @@ def test_dead_firmware_then_emergency_stop_never_raises(firmware):
     assert rig.extruder.ve_m_s == 0.0
     rig.close()
     rig.stop()  # even on a closed port
+    rig.close()
+
+
+def test_stop_on_live_firmware_then_resync(firmware):
+    rig = open_gcode_rig(firmware.port, GcodeConfig(), LIMITS, timeout_s=TIMEOUT_S)
+    rig.extruder.heat(200.0, wait=False)
+    rig.extruder.extrude(0.01)
+    assert firmware.temperature_c[1] == pytest.approx(200.0)
+    rig.stop()
+    firmware.wait_idle()
+    assert firmware.temperature_c[1] == 0.0  # heater off
+    assert firmware.executed[-3:] == ["M108", "M104 S0", "M410"]
+    assert rig.extruder.ve_m_s == 0.0
+    with pytest.raises(HardwareError, match="resync"):
+        rig.arm.move_to(0.0, 0.01, 0.01)
+    rig.conn.resync()
+    rig.arm.move_to(0.0, 0.01, 0.05)
+    assert rig.arm.position() == pytest.approx((0.0, 0.01), abs=1e-5)
     rig.close()

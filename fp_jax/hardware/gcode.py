@@ -9,7 +9,8 @@ the ``*``), after an ``M110 N0`` line-number reset at connect, and waits for ``o
 - ``Error:`` lines -> `FirmwareError`, except Marlin's line-number / checksum errors, which come
   with a resend request and are recovered;
 - ``echo:busy: processing`` and temperature reports keep the wait alive;
-- silence past the timeout -> `SerialTimeout`; an undecodable line -> `FirmwareError` (garbled).
+- silence past the timeout -> `SerialTimeout`; an undecodable line -> `FirmwareError` (garbled);
+  other printable lines are returned as information (an ``ok`` lost to noise ends in a timeout).
 
 After a failure the connection is marked unusable (the firmware's state is unknown) until
 `resync()`; `emergency_stop()` still works and never raises.
