@@ -134,8 +134,18 @@ def test_resend_of_unknown_line_is_an_error(firmware):
     with connect(firmware) as conn:
         conn.send("G21")
         firmware._last_n = 40  # firmware out of step: it will ask for line 41, never sent
-        with pytest.raises(FirmwareError, match="resend of line 41"):
+        with pytest.raises(FirmwareError, match="resend of line 41.*never sent"):
             conn.send("G90")
+
+
+def test_resend_of_acknowledged_line_is_an_error(firmware):
+    with connect(firmware) as conn:
+        conn.send("G21")
+        conn.send("G90")
+        firmware._last_n = 0  # as after a firmware restart: it asks for line 1 again
+        with pytest.raises(FirmwareError, match="acknowledged already"):
+            conn.send("G1 X5")
+    assert firmware.executed.count("G21") == 1 and "G1 X5" not in firmware.executed
 
 
 @pytest.mark.parametrize("firmware", [{"faults": {1: Fault("drop")}}], indirect=True)

@@ -4,8 +4,10 @@
 flight: every line is sent as ``N<n> <command>*<checksum>`` (checksum = XOR of all bytes before
 the ``*``), after an ``M110 N0`` line-number reset at connect, and waits for ``ok``:
 
-- ``Resend: N`` / ``rs N``: resend from line N (Marlin follows a resend request with an ``ok`` that
-  belongs to the rejected line; it is swallowed), at most `max_resends` times per command;
+- ``Resend: N`` / ``rs N``: resend line N (Marlin follows a resend request with an ``ok`` that
+  belongs to the rejected line; it is swallowed), at most `max_resends` times per command. With
+  one line in flight N is the line in flight; a request for an already acknowledged line means
+  the firmware restarted or lost count, and is a `FirmwareError` (replaying moves is unsafe);
 - ``Error:`` lines -> `FirmwareError`, except Marlin's line-number / checksum errors, which come
   with a resend request and are recovered;
 - ``echo:busy: processing`` and temperature reports keep the wait alive;
@@ -34,7 +36,6 @@ import math
 import re
 import threading
 import time
-from collections import OrderedDict
 from typing import Sequence
 
 import serial
@@ -123,7 +124,6 @@ class GcodeConnection:
       ok_after_resend: the firmware follows ``Resend:`` with an ``ok`` (Marlin does); it is then
         swallowed and the resend goes out after it.
       connect_delay_s: wait after opening before talking (boards that reset on open need ~2 s).
-      history: how many sent lines are kept for resends.
     """
 
     def __init__(
@@ -135,7 +135,6 @@ class GcodeConnection:
         max_resends: int = 5,
         ok_after_resend: bool = True,
         connect_delay_s: float = 0.0,
-        history: int = 64,
     ):
         if not timeout_s > 0:
             raise ValueError(f"timeout_s must be > 0 s, got {timeout_s}")
@@ -146,8 +145,6 @@ class GcodeConnection:
         self.max_resends = int(max_resends)
         self.ok_after_resend = bool(ok_after_resend)
         self.bytes_written = 0
-        self._history: OrderedDict[int, str] = OrderedDict()
-        self._history_size = max(int(history), 2)
         self._buf = bytearray()
         self._lock = threading.Lock()
         self._next_n = 0
@@ -187,7 +184,6 @@ class GcodeConnection:
             except (serial.SerialException, OSError) as e:
                 raise HardwareError(f"serial port {self.port!r} failed: {e}") from e
             self._buf.clear()
-            self._history.clear()
             self._next_n = 0
             self._send_locked("M110 N0", self.timeout_s)
 
@@ -211,9 +207,6 @@ class GcodeConnection:
     def _send_locked(self, cmd: str, timeout: float) -> list[str]:
         n = self._next_n
         self._next_n += 1
-        self._history[n] = cmd
-        while len(self._history) > self._history_size:
-            self._history.popitem(last=False)
         try:
             self._write(numbered_line(n, cmd))
             return self._await_ok(n, cmd, timeout)
@@ -275,7 +268,7 @@ class GcodeConnection:
                 if swallow:
                     swallow -= 1
                     if pending_resend is not None:
-                        self._resend_from(pending_resend, n)
+                        self._write(numbered_line(n, cmd))
                         pending_resend = None
                     deadline = time.monotonic() + timeout
                     continue
@@ -292,16 +285,22 @@ class GcodeConnection:
                         f"firmware requested resends more than max_resends={self.max_resends} "
                         f"times for {where} (last: line {k})"
                     )
-                if k > n or k not in self._history:
+                if k > n:
                     raise FirmwareError(
                         f"firmware requested resend of line {k} while at {where}; that line "
-                        "is not in the send history"
+                        "was never sent"
+                    )
+                if k < n:
+                    raise FirmwareError(
+                        f"firmware requested resend of line {k} while at {where}, but lines "
+                        f"{k}..{n - 1} were acknowledged already: the firmware restarted or lost "
+                        "its line counter; replaying moves would be unsafe"
                     )
                 if self.ok_after_resend:
                     swallow += 1
                     pending_resend = k
                 else:
-                    self._resend_from(k, n)
+                    self._write(numbered_line(n, cmd))
                 deadline = time.monotonic() + timeout
                 continue
             if low.startswith("error:") or low.startswith("!!"):
@@ -314,10 +313,6 @@ class GcodeConnection:
                 deadline = time.monotonic() + timeout
                 continue
             info.append(text)
-
-    def _resend_from(self, k: int, n: int) -> None:
-        for i in range(k, n + 1):
-            self._write(numbered_line(i, self._history[i]))
 
     def emergency_stop(self, commands: Sequence[str], drain_s: float = 0.1) -> bool:
         """Write `commands` as plain (unnumbered) lines, best effort; never raises.
