@@ -45,16 +45,20 @@ class Hyper:
     - critic lr 3e-3 (3x): the critic must fit within a few hundred updates; the actor keeps
       the paper's 1e-4, larger actor rates let it run off along a still-wrong critic;
     - gamma 0.9: horizon ~10 steps = one episode; 0.99 was equal or worse on the toy env;
-    - theta 0.15, sigma 0.2 kept (dt 1 = one env step), in units of the correction range.
-    Measured on tests/toy_env.py (leaning line with height-dependent sag, 10 steps, 8 seeds,
-    2-core CPU): greedy reward 0.36 (feedforward) -> median 0.95 after 10 episodes.
+    - theta 0.15 kept (dt 1 = one env step); sigma 0.1 (half the paper's), in units of the
+      correction range: the stationary std 0.1 / sqrt(0.3) = 0.18 of the range already spans
+      the sag to be learnt, and with 0.2 the noise alone cost ~0.2 of the toy env's training
+      reward (greedy rewards were similar).
+    Measured on tests/toy_env.py (leaning line with height-dependent sag, 10 steps, 64-64 nets,
+    batch 16, 8 seeds, 2-core CPU): greedy reward 0.36 (feedforward) -> median 0.97 after 10
+    episodes; training-episode reward (with noise) 0.32 -> ~0.8-0.9.
     """
 
     actor_lr: float = 1e-4
     critic_lr: float = 3e-3
     tau: float = 0.01
     gamma: float = 0.9
-    sigma: float = 0.2
+    sigma: float = 0.1
     theta: float = 0.15
     noise_dt: float = 1.0
     updates_per_step: int = 16  # used up to TrainConfig.max_updates_per_step (static)
@@ -151,6 +155,11 @@ def init(
     del hyper
     if not (isinstance(obs_dim, int) and obs_dim >= 1 and isinstance(act_dim, int) and act_dim >= 1):
         raise ValueError(f"ddpg.init: obs_dim and act_dim must be positive ints, got {obs_dim}, {act_dim}")
+    if action_scale is None:
+        action_scale = jnp.ones((act_dim,), jnp.float32)
+    action_scale = jnp.asarray(action_scale, jnp.float32)
+    if action_scale.shape != (act_dim,):
+        raise ValueError(f"ddpg.init: action_scale must have shape ({act_dim},), got {action_scale.shape}")
     actor = Actor(act_dim=act_dim, hidden=tuple(net.actor_hidden), final_init=net.final_init)
     critic = Critic(hidden=tuple(net.critic_hidden), final_init=net.final_init)
     ka, kc = jax.random.split(key)
@@ -159,11 +168,6 @@ def init(
     actor_params = actor.init(ka, obs)
     critic_params = critic.init(kc, obs, act)
     opt = _adam(net)
-    if action_scale is None:
-        action_scale = jnp.ones((act_dim,), jnp.float32)
-    action_scale = jnp.asarray(action_scale, jnp.float32)
-    if action_scale.shape != (act_dim,):
-        raise ValueError(f"ddpg.init: action_scale must have shape ({act_dim},), got {action_scale.shape}")
     return DDPGState(
         actor_params=actor_params,
         critic_params=critic_params,

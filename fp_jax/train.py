@@ -34,6 +34,7 @@ class TrainConfig:
     max_updates_per_step: static upper bound on DDPG updates per env step; the traced
       `Hyper.updates_per_step` (clipped to it) masks the rest, so it can be swept.
     warmup: no updates until the buffer holds max(warmup, batch_size) transitions.
+      batch 16 / warmup 16: learning starts during episode 2 of ~10 steps (32 waited to ep. 4).
     eval_greedy: after each training episode, also run one noise-free episode with no learning
       and report its rewards (`eval_*` metrics); costs one extra env rollout per episode.
     record_final_info: keep env_state.info at the last step of every episode (for figures).
@@ -41,9 +42,9 @@ class TrainConfig:
 
     n_episodes: int = 10
     max_updates_per_step: int = 16
-    batch_size: int = 32
+    batch_size: int = 16
     buffer_capacity: int = 1024
-    warmup: int = 32
+    warmup: int = 16
     net: NetConfig = NetConfig()
     eval_greedy: bool = False
     record_final_info: bool = True
