@@ -32,7 +32,8 @@ from fp_jax.hardware.safety import (
     UnsafeCommand,
 )
 
-TIMEOUT_S = 0.4
+TIMEOUT_S = 2.0  # success paths: roomy, so a loaded CI machine does not flake
+SHORT_S = 0.4  # where silence is the expected outcome (each such test waits this long)
 LIMITS = Limits(x_min_m=-0.1, x_max_m=0.1, z_min_m=0.0, z_max_m=0.1, v_min_m_s=1e-3,
                 v_max_m_s=0.05, temp_max_c=240.0)
 
@@ -150,7 +151,7 @@ def test_resend_of_acknowledged_line_is_an_error(firmware):
 
 @pytest.mark.parametrize("firmware", [{"faults": {1: Fault("drop")}}], indirect=True)
 def test_silence_raises_serial_timeout(firmware):
-    with connect(firmware) as conn:
+    with connect(firmware, timeout_s=SHORT_S) as conn:
         with pytest.raises(SerialTimeout, match=r"N1 'M105' within 0.4 s"):
             conn.send("M105")
 
@@ -169,26 +170,27 @@ def test_unknown_command_raises(firmware):
 
 
 @pytest.mark.parametrize(
-    "firmware", [{"faults": {1: Fault("busy", busy_count=6, busy_interval_s=0.1)}}],
+    "firmware", [{"faults": {1: Fault("busy", busy_count=8, busy_interval_s=0.1)}}],
     indirect=True,
 )
 def test_busy_keeps_waiting(firmware):
-    # 6 busy lines 0.1 s apart: 0.6 s in all, longer than the 0.4 s silence timeout.
-    with connect(firmware) as conn:
+    # 8 busy lines 0.1 s apart: 0.8 s in all, longer than the 0.4 s silence timeout.
+    with connect(firmware, timeout_s=SHORT_S) as conn:
         conn.send("M105")
         conn.send("G21")
 
 
-@pytest.mark.parametrize("busy_interval_s", [0.05, None])
+@pytest.mark.parametrize("busy_interval_s", [0.1, None])
 def test_long_dwell_needs_busy_keepalive(busy_interval_s):
-    # G4 S16 dwells 16 simulated s = 0.8 real s at time_scale 0.05, past the 0.4 s timeout.
-    with FakeMarlin(time_scale=0.05, busy_interval_s=busy_interval_s) as fw, connect(fw) as conn:
+    # G4 S20 dwells 20 simulated s = 1 real s at time_scale 0.05, past the 0.4 s timeout.
+    with (FakeMarlin(time_scale=0.05, busy_interval_s=busy_interval_s) as fw,
+          connect(fw, timeout_s=SHORT_S) as conn):
         if busy_interval_s is None:
             with pytest.raises(SerialTimeout):
-                conn.send("G4 S16")
+                conn.send("G4 S20")
         else:
-            conn.send("G4 S16")
-            assert fw.executed[-1] == "G4 S16"
+            conn.send("G4 S20")
+            assert fw.executed[-1] == "G4 S20"
 
 
 def test_loop_url_opens_and_times_out():
@@ -325,9 +327,11 @@ def test_e_on_the_wire_matches_volume_conservation(firmware):
 
 
 def test_heat_waits_with_temperature_reports():
-    with FakeMarlin(time_scale=0.01, heat_rate_c_per_s=10.0) as fw:
-        rig = open_gcode_rig(fw.port, GcodeConfig(), LIMITS, timeout_s=TIMEOUT_S)
-        rig.extruder.heat(210.0)  # 19 simulated s of reports, each < timeout apart
+    # 19 reports 0.05 s apart: 0.95 s of heating, past the 0.4 s silence timeout.
+    with FakeMarlin(time_scale=0.05, heat_rate_c_per_s=10.0) as fw:
+        cfg = GcodeConfig(heat_timeout_s=SHORT_S)
+        rig = open_gcode_rig(fw.port, cfg, LIMITS, timeout_s=SHORT_S)
+        rig.extruder.heat(210.0)
         assert fw.temperature_c == (pytest.approx(210.0), pytest.approx(210.0))
         assert fw.executed[-1] == "M109 S210.0"
         rig.extruder.heat(200.0, wait=False)
@@ -337,7 +341,7 @@ def test_heat_waits_with_temperature_reports():
 
 @pytest.mark.parametrize("firmware", [{"faults": {5: Fault("dead")}}], indirect=True)
 def test_dead_firmware_then_emergency_stop_never_raises(firmware):
-    rig = open_gcode_rig(firmware.port, GcodeConfig(), LIMITS, timeout_s=TIMEOUT_S)
+    rig = open_gcode_rig(firmware.port, GcodeConfig(), LIMITS, timeout_s=SHORT_S)
     rig.extruder.extrude(0.01)
     with pytest.raises(SerialTimeout):
         rig.arm.move_to(0.01, 0.01, 0.01)  # line 4 M400, line 5 M114: dead

@@ -286,7 +286,7 @@ class FakeMarlin:
             now = time.monotonic()
             if now >= until:
                 return
-            time.sleep(max(0.0, min(until, next_busy) - now))
+            time.sleep(max(0.0, min(until, next_busy, now + 0.02) - now))  # stop stays prompt
             if interval is not None and time.monotonic() >= next_busy:
                 emit("echo:busy: processing")
                 next_busy += interval
