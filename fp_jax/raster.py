@@ -11,7 +11,7 @@ into:
 * the soft edge image 4 o (1 - o): a ~1 px wide band on the strand's boundary that peaks at 1,
   comparable to Canny's binary edge image I_t of the camera path,
 * the soft state vector: per row the occupancy-weighted mean column, 1-based (u + 1) as the
-  paper's state s(i), gated to 0 on rows whose occupancy sums to less than ~0.5 px.
+  paper's state s(i), gated smoothly to exactly 0 on rows whose occupancy sums to < 0.25 px.
 
 Cost: O(H x W x N) (40 000 x N distance evaluations for the 200x200 crop), fully vectorised,
 no Python loops at trace time. Inactive segments get a distance of +BIG and never show up, so a
@@ -129,16 +129,18 @@ def edges_from_occupancy(occ: jnp.ndarray) -> jnp.ndarray:
     return 4.0 * occ * (1.0 - occ)
 
 
-def state_from_occupancy(occ: jnp.ndarray, min_row_px: float = 0.5, gate_px: float = 0.1) -> jnp.ndarray:
+def state_from_occupancy(occ: jnp.ndarray, row_lo_px: float = 0.25, row_hi_px: float = 0.75) -> jnp.ndarray:
     """Soft state vector (H,): per row the occupancy-weighted mean column, 1-based.
 
-    Rows whose occupancy sums to less than `min_row_px` are gated to 0 by a logistic gate of
-    scale `gate_px` (so s is smooth and 0 on empty rows, never NaN).
+    The row's occupancy sum m (pixels) gates it with a C1 smoothstep: exactly 0 for
+    m <= `row_lo_px` (an empty row reads 0, as the paper defines), exactly 1 for m >= `row_hi_px`
+    (a covered row, m ~ strand width ~3 px, is not biased toward 0). Never NaN.
     """
     cols = jnp.arange(occ.shape[-1], dtype=occ.dtype)
     mass = jnp.sum(occ, axis=-1)
     centre = jnp.sum(occ * cols, axis=-1) / jnp.maximum(mass, 1e-6)
-    gate = jax.nn.sigmoid((mass - min_row_px) / gate_px)
+    x = jnp.clip((mass - row_lo_px) / (row_hi_px - row_lo_px), 0.0, 1.0)
+    gate = x * x * (3.0 - 2.0 * x)
     return gate * (centre + 1.0)
 
 
