@@ -169,6 +169,13 @@ def make_train(config: TrainConfig, env):
         train_step = make_train_step(config, env, hyper)
         k_init, k_env, k_run = jax.random.split(key, 3)
         env_state = env.reset(k_env, env_params)
+        # Shapes are static: check the env against its declared dims once, at trace time.
+        if jnp.shape(env_state.obs) != (env.obs_dim,):
+            raise ValueError(f"env.reset(...).obs has shape {jnp.shape(env_state.obs)}, env.obs_dim={env.obs_dim}")
+        if jnp.shape(env.feedforward(env_state)) != (env.act_dim,):
+            raise ValueError(
+                f"env.feedforward(state) has shape {jnp.shape(env.feedforward(env_state))}, env.act_dim={env.act_dim}"
+            )
         d = ddpg.init(k_init, env.obs_dim, env.act_dim, hyper, config.net, env.action_scale)
         example = Transition(
             obs=jnp.zeros((env.obs_dim,), jnp.float32),

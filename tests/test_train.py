@@ -16,30 +16,30 @@ HYPER = T.Hyper()
 
 
 @pytest.fixture(scope="module")
-def single():
-    return jax.jit(T.make_train(CFG, ENV))
-
-
-@pytest.fixture(scope="module")
-def grid_run():
-    """3 seeds x 2 points that vary hyperparameters and env params together."""
+def grid_fn():
+    """jit(vmap over 3 seeds x vmap over 2 points that vary hyperparameters and env params)."""
     hypers = jax.tree_util.tree_map(lambda a, b: jnp.array([a, b]), HYPER, HYPER.replace(updates_per_step=4, sigma=0.2))
     params = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), make_params(), make_params(sag=0.002))
     train = T.make_train(CFG, ENV)
     f = jax.jit(jax.vmap(jax.vmap(train, in_axes=(0, None, None)), in_axes=(None, 0, 0)))
     keys = jax.random.split(jax.random.PRNGKey(7), 3)
-    return jax.block_until_ready(f(keys, hypers, params))
+    return f, (keys, hypers, params)
 
 
-def test_same_seed_repeats_bit_for_bit_and_seeds_differ(single):
-    params = make_params()
-    _, m1 = single(jax.random.PRNGKey(0), HYPER, params)
-    _, m2 = single(jax.random.PRNGKey(0), HYPER, params)
-    _, m3 = single(jax.random.PRNGKey(1), HYPER, params)
+@pytest.fixture(scope="module")
+def grid_run(grid_fn):
+    f, args = grid_fn
+    return jax.block_until_ready(f(*args))
+
+
+def test_same_seed_repeats_bit_for_bit_and_seeds_differ(grid_fn, grid_run):
+    f, args = grid_fn
+    _, m1 = grid_run
+    _, m2 = f(*args)
     for a, b in zip(jax.tree_util.tree_leaves(m1), jax.tree_util.tree_leaves(m2)):
         np.testing.assert_array_equal(a, b)
-    assert not np.array_equal(m1["rewards"], m3["rewards"])
-    assert not np.array_equal(m1["corrections"], m3["corrections"])
+    assert not np.array_equal(m1["rewards"][0, 0], m1["rewards"][0, 1])
+    assert not np.array_equal(m1["corrections"][0, 0], m1["corrections"][0, 1])
 
 
 def test_vmapped_grid_shapes_and_independent_seeds(grid_run):
@@ -91,13 +91,14 @@ def test_short_training_improves_reward_on_toy_env(grid_run):
     assert np.median(tr[:, -3:].mean(1) - tr[:, 0]) > 0.15
 
 
-def test_policy_action_after_training_is_feedforward_plus_scaled_mu(single):
-    ts, _ = single(jax.random.PRNGKey(3), HYPER, make_params())
+def test_policy_action_after_training_is_feedforward_plus_scaled_mu(grid_run):
+    ts, _ = grid_run
+    d = jax.tree_util.tree_map(lambda x: x[0, 0], ts.ddpg)  # default hyper, first seed
     env_state = ENV.reset(jax.random.PRNGKey(0), make_params())
     ff = ENV.feedforward(env_state)
-    a = jax.jit(T.policy_action)(ts.ddpg, env_state.obs, ff)
+    a = jax.jit(T.policy_action)(d, env_state.obs, ff)
     chex.assert_shape(a, (3,))
-    np.testing.assert_allclose(a, ff + ENV.action_scale * ddpg.act_normalised(ts.ddpg, env_state.obs), rtol=1e-6)
+    np.testing.assert_allclose(a, ff + ENV.action_scale * ddpg.act_normalised(d, env_state.obs), rtol=1e-6)
     assert not np.allclose(a, ff, rtol=0, atol=1e-5)  # the trained policy corrects the feedforward
 
 
@@ -106,3 +107,11 @@ def test_bad_config_raises():
         T.TrainConfig(batch_size=0)
     with pytest.raises(ValueError, match="warmup"):
         T.TrainConfig(warmup=-1)
+
+
+def test_env_with_wrong_obs_dim_raises():
+    import dataclasses
+
+    bad = dataclasses.replace(ENV, obs_dim=7)
+    with pytest.raises(ValueError, match="obs_dim"):
+        jax.eval_shape(T.make_train(CFG, bad), jax.random.PRNGKey(0), HYPER, make_params())
