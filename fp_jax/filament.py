@@ -28,8 +28,6 @@ Units: SI throughout (metres, seconds, kilograms, kelvin differences; temperatur
 from __future__ import annotations
 
 import dataclasses
-import functools
-from typing import NamedTuple
 
 import jax
 import jax.numpy as jnp
@@ -66,7 +64,7 @@ class PLA:
     wlf_c2: float = 51.6  # K
     t_extrude: float = 210.0  # deg C
     t_air: float = 25.0  # deg C
-    h_conv: float = 100.0  # W/(m^2 K); ~30 still air, 100 gentle fan, 200-300 strong fan
+    h_conv: float = 250.0  # W/(m^2 K); ~30 still air, 100 gentle fan, 200-300 part-cooling fan
     nozzle_radius: float = 0.4e-3  # m (0.8 mm nozzle)
     gravity: float = G  # m/s^2
     extrusion_speed: float = 0.01  # m/s, ve: length of nozzle-diameter strand extruded per second
@@ -113,9 +111,9 @@ class SimConfig:
     n_segments: int = 40
     segment_length: float = 1.5e-3
     substeps: int = 200
-    dt_max: float = 2.5e-3
+    dt_max: float = 2.5e-3  # dt <= timeconst / 4 of the 10 ms soft constraints (transients stay damped)
     tau_num: float = 4e-3  # s, numerical parallel damper K * tau_num for the explicit spring
-    mass_scale: float = 1.0e4
+    mass_scale: float = 30.0
     armature_factor: float = 1.0  # hinge armature = factor * dt^2 * (adjacent bend stiffness)
     solver_iterations: int = 1
     ls_iterations: int = 4
@@ -128,15 +126,19 @@ def mjcf(cfg: SimConfig, pla: PLA = PLA()) -> str:
     bed_z = -r if cfg.bed_z is None else cfg.bed_z
     m0 = float(pla.density) * np.pi * r**2 * l * cfg.mass_scale
     bodies, eqs, tendons = [], [], []
+    # Soft constraints: violation ~ (1 - d) timeconst^2 * load / mass. d = 0.99 is as stiff as
+    # float32 Newton stays well conditioned. Constant impedance with a 10 m width: MJX evaluates
+    # power(1 - |pos|/width, p) in a masked branch, whose gradient is NaN once |pos| > width.
+    stiff = 'solref="0.01 1" solimp="0.99 0.99 10"'
     for i in range(n):
         bodies.append(
             f'<body name="seg{i}"><joint name="x{i}" type="slide" axis="1 0 0"/>'
             f'<joint name="z{i}" type="slide" axis="0 0 1"/>'
             f'<joint name="a{i}" type="hinge" axis="0 -1 0"/>'
             f'<geom name="cap{i}" type="capsule" fromto="{-l/2} 0 0 {l/2} 0 0" size="{r}" '
-            f'mass="{m0}" contype="1" conaffinity="0" rgba="0.9 0.9 0.85 1"/></body>'
+            f'mass="{m0}" contype="1" conaffinity="0" {stiff} rgba="0.9 0.9 0.85 1"/></body>'
         )
-    conn = 'solref="0.01 1" solimp="0.99 0.99 0.001"'
+    conn = 'solref="0.01 1" solimp="0.99 0.99 10"'
     eqs.append(f'<connect name="bed" body1="seg0" anchor="{-l/2} 0 0" {conn}/>')
     for i in range(1, n):
         eqs.append(f'<connect name="c{i}" body1="seg{i-1}" body2="seg{i}" anchor="{l/2} 0 0" {conn}/>')
@@ -149,10 +151,14 @@ def mjcf(cfg: SimConfig, pla: PLA = PLA()) -> str:
         )
     return f"""<mujoco model="fp_jax_filament">
   <option timestep="{cfg.dt_max}" gravity="0 0 0" integrator="implicitfast" solver="Newton"
-          iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}"/>
+          iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}">
+    <!-- refsafe (timeconst >= 2 dt) is off: dt_max already keeps dt <= timeconst / 4, and its
+         max(timeconst, 2 dt) makes reverse-mode gradients through a traced dt NaN. -->
+    <flag refsafe="disable"/>
+  </option>
   <worldbody>
     <light pos="0 -0.3 0.3" dir="0 1 -1"/>
-    <geom name="bed" type="plane" pos="0 0 {bed_z}" size="0.3 0.3 0.01" contype="0" conaffinity="1"
+    <geom name="bed" type="plane" pos="0 0 {bed_z}" size="0.3 0.3 0.01" contype="0" conaffinity="1" {stiff}
           rgba="0.25 0.25 0.28 1"/>
     {''.join(bodies)}
   </worldbody>
@@ -161,16 +167,17 @@ def mjcf(cfg: SimConfig, pla: PLA = PLA()) -> str:
 </mujoco>"""
 
 
-class Filament(NamedTuple):
-    """A compiled strand simulator: static config plus the MuJoCo/MJX models (host objects)."""
+@struct.dataclass
+class Filament:
+    """A compiled strand simulator: static config plus the MJX model (a pytree, so builds that
+    differ only in numbers share one compiled program when passed as a jit argument)."""
 
-    cfg: SimConfig
-    mj_model: mujoco.MjModel
+    cfg: SimConfig = struct.field(pytree_node=False)
     mjx_model: mjx.Model
 
 
-def build(cfg: SimConfig = SimConfig(), pla: PLA = PLA()) -> Filament:
-    """Compile the MJCF for `cfg` (host side, once); physical parameters stay free (pytree)."""
+def mj_model(cfg: SimConfig = SimConfig(), pla: PLA = PLA()) -> mujoco.MjModel:
+    """The C MuJoCo model of the strand (anchors set; constraints start inactive)."""
     if cfg.n_segments < 2:
         raise ValueError(f"n_segments must be >= 2, got {cfg.n_segments}")
     if cfg.substeps < 1 or cfg.dt_max <= 0:
@@ -183,7 +190,12 @@ def build(cfg: SimConfig = SimConfig(), pla: PLA = PLA()) -> Filament:
     m.eq_data[0, 0:3] = [-l / 2, 0, 0]
     m.eq_data[n:, 0:3] = [l / 2, 0, 0]
     m.eq_active0[:] = 0
-    return Filament(cfg, m, mjx.put_model(m))
+    return m
+
+
+def build(cfg: SimConfig = SimConfig(), pla: PLA = PLA()) -> Filament:
+    """Compile the MJCF for `cfg` (host side, once); physical parameters stay free (pytree)."""
+    return Filament(cfg=cfg, mjx_model=mjx.put_model(mj_model(cfg, pla)))
 
 
 @struct.dataclass
@@ -195,6 +207,7 @@ class FilamentState:
     temperature: jax.Array  # deg C
     radius: jax.Array  # m, drawn radius of each segment
     mass: jax.Array  # kg
+    birth_time: jax.Array  # s, when each segment left the nozzle
     rest_angle: jax.Array  # rad, rest angle of bend tendon j (j=0: segment 0 vs the bed)
     stiffness: jax.Array  # N m / rad of bend tendon j at the last substep
     nozzle: jax.Array  # (2,) m, nozzle tip (x, z)
@@ -230,6 +243,7 @@ def init(sim: Filament, pla: PLA, start_xz, key: jax.Array | None = None) -> Fil
         temperature=jnp.full(n, pla.t_extrude, jnp.float32) * 1.0,
         radius=jnp.full(n, pla.nozzle_radius, jnp.float32) * 1.0,
         mass=z,
+        birth_time=z,
         rest_angle=z,
         stiffness=z,
         nozzle=start,
@@ -245,6 +259,40 @@ def init(sim: Filament, pla: PLA, start_xz, key: jax.Array | None = None) -> Fil
         max_gap=f0,
         dt_exceeded=jnp.bool_(False),
     )
+
+
+def straight_strand(sim: Filament, pla: PLA, start_xz, angle: float, n_active: int, temperature: float):
+    """A ready-made straight strand of `n_active` nozzle-radius segments at `angle` (rad from +x
+    towards +z), pinned at `start_xz` (m), stress-free, at a uniform `temperature` (deg C), with the
+    nozzle released. For validation (e.g. a cold cantilever) and for perception tests.
+    """
+    cfg = sim.cfg
+    n, l = cfg.n_segments, cfg.segment_length
+    if not 0 < n_active <= n:
+        raise ValueError(f"n_active must be in 1..{n}, got {n_active}")
+    s = init(sim, pla, start_xz)
+    idx = jnp.arange(n)
+    act = idx < n_active
+    u = jnp.array([jnp.cos(angle), jnp.sin(angle)])
+    centres = s.start[None] + (idx[:, None] + 0.5) * l * u[None]
+    q = s.data.qpos.reshape(n, 3)
+    q = jnp.where(act[:, None], jnp.concatenate([centres, jnp.full((n, 1), angle)], -1), q)
+    r = jnp.full(n, pla.nozzle_radius, jnp.float32)
+    temp = jnp.full(n, temperature, jnp.float32)
+    s = s.replace(
+        data=s.data.replace(qpos=q.reshape(-1)),
+        active=act,
+        temperature=temp,
+        radius=r,
+        mass=jnp.where(act, pla.density * jnp.pi * r**2 * l, 0.0),
+        n_active=jnp.int32(n_active),
+        nozzle=s.start + n_active * l * u,
+        holding=jnp.bool_(False),
+    )
+    theta, jact, inertia, t_j = _joint_geometry(sim, s)
+    clamp = jnp.where(idx == 0, 2.0, 1.0)
+    k = jnp.where(jact, clamp * pla.modulus(t_j) * inertia / l, 0.0)
+    return s.replace(rest_angle=jnp.where(jact, theta, 0.0), stiffness=k)
 
 
 def _poses(state: FilamentState):
@@ -276,6 +324,11 @@ def segment_mask(state: FilamentState) -> jax.Array:
     return state.active
 
 
+def _norm(v, axis=-1):
+    """Euclidean norm with a finite gradient at 0 (a plain norm's is NaN there)."""
+    return jnp.sqrt(jnp.sum(v * v, axis=axis) + 1e-30)
+
+
 def _wrap(a):
     return (a + jnp.pi) % (2 * jnp.pi) - jnp.pi
 
@@ -299,7 +352,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     f32 = jnp.float32
 
     # --- extrusion: mass leaves the nozzle at ve; a segment is emitted per l of nozzle travel
-    travel = jnp.linalg.norm(p_new - state.nozzle)
+    travel = _norm(p_new - state.nozzle)
     dm = jnp.where(extruding, pla.density * pla.nozzle_area * pla.extrusion_speed * dt, 0.0)
     path = state.path_since_emit + jnp.where(extruding, travel, 0.0)
     pending = state.mass_pending + dm
@@ -309,7 +362,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     starts, ends = segment_ends(state, l / 2)
     p0 = jnp.where(state.n_active > 0, ends[jnp.maximum(state.n_active - 1, 0)], state.start)
     chord = p_new - p0
-    dist = jnp.linalg.norm(chord)
+    dist = _norm(chord)
     u = jnp.where(dist > 1e-9, chord / jnp.maximum(dist, 1e-9), jnp.array([0.0, 1.0]))
     _, _, a = _poses(state)
     ang = jnp.arctan2(u[1], u[0])
@@ -321,8 +374,9 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     q = jnp.where(new[:, None], jnp.stack([centre[0], centre[1], ang])[None], q)
     qvel = jnp.where(jnp.repeat(new, 3), 0.0, state.data.qvel)
     seg_mass = jnp.where(new, pending, state.mass)
-    radius = jnp.where(new, jnp.sqrt(pending / (pla.density * jnp.pi * l)), state.radius)
+    radius = jnp.where(new, jnp.sqrt(jnp.maximum(pending, 1e-15) / (pla.density * jnp.pi * l)), state.radius)
     temperature = jnp.where(new, pla.t_extrude, state.temperature)
+    birth = jnp.where(new, state.time, state.birth_time)
     active = state.active | new
     n_active = state.n_active + emit.astype(jnp.int32)
     path = jnp.where(due, path - l, path)
@@ -330,7 +384,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     hold_pt = p0 + u * l  # the nozzle holds the new end where it was extruded
     state = state.replace(
         data=state.data.replace(qpos=q.reshape(-1), qvel=qvel),
-        active=active, radius=radius, mass=seg_mass, n_active=n_active,
+        active=active, radius=radius, mass=seg_mass, n_active=n_active, birth_time=birth,
         overflow=state.overflow + (due & ~emit).astype(jnp.int32),
     )
 
@@ -385,7 +439,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
 
     state = state.replace(data=d, rest_angle=rest, stiffness=k_new, hold_point=hold_world)
     s2, e2 = segment_ends(state, l / 2)
-    gaps = jnp.linalg.norm(s2[1:] - e2[:-1], axis=-1)
+    gaps = _norm(s2[1:] - e2[:-1])
     gap = jnp.max(jnp.where(idx[1:] < n_active, gaps, 0.0))
     return state.replace(
         nozzle=p_new.astype(f32),
@@ -407,7 +461,7 @@ def step(sim: Filament, pla: PLA, state: FilamentState, command) -> FilamentStat
     command = jnp.asarray(command, jnp.float32)
     target, v = command[:2], jnp.maximum(command[2], 1e-6)
     p0 = state.nozzle
-    duration = jnp.linalg.norm(target - p0) / v
+    duration = _norm(target - p0) / v
     ks = sim.cfg.substeps
     dt = duration / ks
     fr = jnp.arange(1, ks + 1, dtype=jnp.float32) / ks
@@ -422,8 +476,9 @@ def step(sim: Filament, pla: PLA, state: FilamentState, command) -> FilamentStat
 
 
 def settle(sim: Filament, pla: PLA, state: FilamentState, duration: float, substeps: int | None = None):
-    """End of print: extrusion stops, the nozzle lets go, the strand cools for `duration` s."""
-    ks = substeps or sim.cfg.substeps
+    """End of print: extrusion stops, the nozzle lets go, the strand cools for `duration` s
+    (a static float). Substeps default to ceil(duration / dt_max)."""
+    ks = substeps or max(1, int(np.ceil(float(duration) / sim.cfg.dt_max)))
     dt = jnp.asarray(duration, jnp.float32) / ks
 
     def body(s, _):

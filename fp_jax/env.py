@@ -1,0 +1,225 @@
+"""The printing task as a functional env (mujoco_playground style): `reset(key, params)` and
+`step(state, action)` over a `State` pytree, for fp_jax.train.make_train.
+
+One episode prints the desired curve in `n_steps` moves. Action a_t = [x, z, v] (m, m, m/s):
+the nozzle moves straight to (x, z) at speed v while extruding at ve (Sec. IV-A). Actions are
+clipped to the workspace, to a maximum step length and to [v_min, v_max]; `info["clipped"]`
+says which components were clipped. After the last move the extruder stops, the nozzle lets go
+and the strand cools for `settle_s` seconds before the last image is taken, so the final reward
+sees the set shape (this is where a fast print's sag shows).
+
+Observation: the augmented state s_bar = (s_t, s_r,t) / image size (Sec. III): the soft state
+vector of the rendered strand (1-based column per row, 0 = empty; see fp_jax.raster) and the
+state reference of the desired curve for z in [z_1, z_t] at the nozzle's current reference
+height. Reward: Eq. 12 between the soft edge image I_t and the reference image H_t.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from fp_jax import curves, filament, raster, reference, reward
+from fp_jax.camera import Camera, default_camera
+
+
+@struct.dataclass
+class EnvParams:
+    """Everything numeric an episode needs (pytree): plant, camera, references, feedforward."""
+
+    pla: filament.PLA
+    sim: filament.Filament
+    camera: Camera
+    points: jax.Array  # (n+1, 2) m, sampled curve P
+    feedforward: jax.Array  # (n, 3) a_r,t (Eq. 10)
+    ref_state: jax.Array  # (n+1, H) s_r,t for z up to z_1 .. z_{n+1}
+    ref_image: jax.Array  # (n+1, H, W) H_t
+
+
+@struct.dataclass
+class State:
+    params: EnvParams
+    strand: filament.FilamentState
+    t: jax.Array  # int32, moves done
+    obs: jax.Array  # (2H,)
+    reward: jax.Array
+    done: jax.Array
+    info: dict
+
+
+@dataclasses.dataclass(frozen=True)
+class PrintEnv:
+    """Static description of a printing task (hashable; numbers live in EnvParams).
+
+    correction_m: largest correction of the target point (m) the policy can add per axis.
+    speed_correction: largest speed correction as a fraction of ve.
+    v_min_frac / v_max_frac: speed limits as fractions of ve (also sets substeps: every move,
+    however long, is split into substeps no longer than the simulator's dt_max).
+    """
+
+    curve: curves.Curve
+    n_steps: int = 10
+    ve: float = 0.01
+    segment_length: float = 2.0e-3
+    correction_m: float = 0.002
+    speed_correction: float = 0.25
+    v_min_frac: float = 0.75
+    v_max_frac: float = 1.5
+    settle_s: float = 3.0
+    workspace: curves.Workspace = curves.Workspace()
+    dt_max: float = 2.5e-3
+    slack: float = 1.4  # pre-allocated strand length / curve length
+
+    def __post_init__(self):
+        if self.n_steps < 2:
+            raise ValueError(f"n_steps must be >= 2, got {self.n_steps}")
+        if not (0 < self.v_min_frac <= 1 <= self.v_max_frac):
+            raise ValueError("need 0 < v_min_frac <= 1 <= v_max_frac")
+        if not self.workspace.v_min <= self.v_min_frac * self.ve:
+            raise ValueError(
+                f"ve * v_min_frac = {self.v_min_frac * self.ve} m/s is below the workspace's v_min {self.workspace.v_min}"
+            )
+        if self.v_max_frac * self.ve > self.workspace.v_max:
+            raise ValueError(
+                f"ve * v_max_frac = {self.v_max_frac * self.ve} m/s exceeds the workspace's v_max {self.workspace.v_max}"
+            )
+
+    # --- static sizes -------------------------------------------------------------------
+    @property
+    def step_length_max(self) -> float:
+        with jax.ensure_compile_time_eval():
+            p = np.asarray(curves.sample(self.curve, self.n_steps))
+        return float(np.max(np.linalg.norm(np.diff(p, axis=0), axis=1)) + 2 * math.sqrt(2) * self.correction_m)
+
+    @property
+    def sim_config(self) -> filament.SimConfig:
+        n_seg = int(math.ceil(self.slack * curves.arc_length(self.curve) / self.segment_length)) + 2
+        duration = self.step_length_max / (self.v_min_frac * self.ve)
+        return filament.SimConfig(
+            n_segments=n_seg,
+            segment_length=self.segment_length,
+            substeps=int(math.ceil(duration / self.dt_max)),
+            dt_max=self.dt_max,
+        )
+
+    @property
+    def obs_dim(self) -> int:
+        return 2 * 200
+
+    @property
+    def act_dim(self) -> int:
+        return 3
+
+    @property
+    def episode_length(self) -> int:
+        return self.n_steps
+
+    @property
+    def action_scale(self) -> jax.Array:
+        return jnp.array([self.correction_m, self.correction_m, self.speed_correction * self.ve], jnp.float32)
+
+    # --- parameters ----------------------------------------------------------------------
+    def make_params(self, pla: filament.PLA | None = None, camera: Camera | None = None) -> EnvParams:
+        """Host-side: build the simulator and precompute references (once per task)."""
+        pla = filament.PLA(extrusion_speed=self.ve) if pla is None else pla
+        if abs(float(pla.extrusion_speed) - self.ve) > 1e-12:
+            raise ValueError(f"pla.extrusion_speed {pla.extrusion_speed} != env ve {self.ve}")
+        camera = default_camera() if camera is None else camera
+        P = curves.sample(self.curve, self.n_steps)
+        poly = curves.dense_polyline(self.curve)
+        s_ref, h_ref = jax.jit(reference.episode_references, static_argnums=())(poly, P[:, 1], camera)
+        return EnvParams(
+            pla=pla,
+            sim=filament.build(self.sim_config, pla),
+            camera=camera,
+            points=P,
+            feedforward=curves.feedforward_actions(P, self.ve),
+            ref_state=s_ref,
+            ref_image=h_ref,
+        )
+
+    # --- dynamics ------------------------------------------------------------------------
+    def _observe(self, params: EnvParams, strand, ref_idx):
+        nodes = filament.centre_line(params.sim, strand)
+        s, edges = raster.render_state_and_edges(nodes, strand.radius, strand.active, params.camera)
+        h = params.ref_image[ref_idx]
+        r = reward.correlation_reward(edges, h)
+        obs = jnp.concatenate([s, params.ref_state[ref_idx]]) / params.camera.height
+        return obs, r, nodes, s
+
+    def reset(self, key: jax.Array, params: EnvParams) -> State:
+        del key  # the plant is deterministic; exploration noise lives in the learner
+        strand = filament.init(params.sim, params.pla, params.points[0])
+        obs, _, nodes, s = self._observe(params, strand, 0)
+        return State(
+            params=params,
+            strand=strand,
+            t=jnp.int32(0),
+            obs=obs,
+            reward=jnp.float32(0.0),
+            done=jnp.bool_(False),
+            info=self._info(strand, nodes, s, jnp.zeros(3, bool)),
+        )
+
+    def feedforward(self, state: State) -> jax.Array:
+        return state.params.feedforward[jnp.minimum(state.t, self.n_steps - 1)]
+
+    def clip_action(self, state: State, action):
+        """Clip to the workspace box, the step length limit and [v_min, v_max]; flags (3,)."""
+        ws = self.workspace
+        a = jnp.asarray(action, jnp.float32)
+        p0 = state.strand.nozzle
+        lo = jnp.array([ws.x_min, ws.z_min])
+        hi = jnp.array([ws.x_max, ws.z_max])
+        p = jnp.clip(a[:2], lo, hi)
+        d = p - p0
+        dist = jnp.sqrt(jnp.sum(d * d) + 1e-30)
+        lmax = self.step_length_max
+        p = jnp.where(dist > lmax, p0 + d * (lmax / dist), p)
+        v = jnp.clip(a[2], self.v_min_frac * self.ve, self.v_max_frac * self.ve)
+        clipped = jnp.concatenate([p != a[:2], (v != a[2])[None]])
+        bad = ~jnp.isfinite(a)
+        # a NaN action (a diverged policy) becomes the feedforward action and is flagged
+        out = jnp.where(bad, self.feedforward(state), jnp.concatenate([p, v[None]]))
+        return out, clipped | bad
+
+    def step(self, state: State, action) -> State:
+        params = state.params
+        a, clipped = self.clip_action(state, action)
+        strand = filament.step(params.sim, params.pla, state.strand, a)
+        last = state.t == self.n_steps - 1
+        strand = jax.lax.cond(
+            last, lambda s: filament.settle(params.sim, params.pla, s, self.settle_s), lambda s: s, strand
+        )
+        t = state.t + 1
+        obs, r, nodes, s = self._observe(params, strand, t)
+        return state.replace(
+            strand=strand, t=t, obs=obs, reward=r, done=last, info=self._info(strand, nodes, s, clipped, a)
+        )
+
+    @staticmethod
+    def _info(strand, nodes, s, clipped, action=None):
+        return {
+            "clipped": clipped,
+            "action": jnp.zeros(3) if action is None else action,
+            "nodes": nodes,
+            "radius": strand.radius,
+            "mask": strand.active,
+            "state": s,
+            "overflow": strand.overflow,
+            "dt_exceeded": strand.dt_exceeded,
+            "max_gap": strand.max_gap,
+        }
+
+
+def straight_line_env(**kw) -> PrintEnv:
+    return PrintEnv(curve=curves.leaning_line(), **kw)
+
+
+def semicircle_env(**kw) -> PrintEnv:
+    return PrintEnv(curve=curves.semicircle(), **kw)
