@@ -1,0 +1,10 @@
+"""The paper's semicircle task (Sec. IV, Fig. 6/8) on the simulated rig.
+
+    python -m experiments.semicircle [--seeds 8] [--episodes 10]
+"""
+
+from experiments.common import ExperimentConfig, parse, run
+from fp_jax.env import semicircle_env
+
+if __name__ == "__main__":
+    run(parse(ExperimentConfig(name="semicircle")), semicircle_env)

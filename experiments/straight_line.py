@@ -1,0 +1,10 @@
+"""The paper's leaning straight line task (Sec. IV, Fig. 5/7) on the simulated rig.
+
+    python -m experiments.straight_line [--seeds 8] [--episodes 10]
+"""
+
+from experiments.common import ExperimentConfig, parse, run
+from fp_jax.env import straight_line_env
+
+if __name__ == "__main__":
+    run(parse(ExperimentConfig(name="straight_line")), straight_line_env)
