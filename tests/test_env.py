@@ -11,7 +11,9 @@ from fp_jax import curves, env as env_lib
 
 @pytest.fixture(scope="module")
 def small():
-    e = env_lib.PrintEnv(curve=curves.leaning_line(end=(0.004, 0.012)), n_steps=3, settle_s=1.0)
+    e = env_lib.PrintEnv(
+        curve=curves.leaning_line(end=(0.004, 0.012)), n_steps=3, settle_s=1.0, correction_m=5e-4, v_min_frac=0.9
+    )
     return e, e.make_params()
 
 

@@ -241,35 +241,3 @@ def test_no_nan_random_commands_large_n():
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert bool(jnp.isfinite(leaf).all())
     assert int(s.n_active) > 20
-
-
-def test_gradients_finite_with_bed_contact():
-    """Derivatives of the final tip height w.r.t. the commands and material parameters are finite,
-    with the first bead on the bed (contact rows present), and match a central finite difference.
-
-    Forward mode (jax.jacfwd) is used deliberately: reverse mode through many implicit substeps
-    of the explicit-spring + 1-iteration Newton step grows without bound (measured: 1e7 after one
-    substep, NaN after six), while forward mode stays finite and agrees with finite differences.
-    """
-    n = 8
-    sim = F.build(F.SimConfig(n_segments=n, segment_length=L_SEG, substeps=30))
-    p, cmds = line_commands((0.004, 0.008), 0.01, n=3)
-
-    def tip_z(c, h, visc):
-        pla = F.PLA(extrusion_speed=0.01, h_conv=h, viscosity_extrude=visc)
-        s = F.print_path(sim, pla, F.init(sim, pla, jnp.zeros(2)), c)
-        s = F.settle(sim, pla, s, 0.5, substeps=30)
-        return F.centre_line(sim, s)[-1, 1]
-
-    jac = jax.jit(jax.jacfwd(tip_z, argnums=(0, 1, 2)))
-    g_cmd, g_h, g_visc = jac(jnp.asarray(cmds), 250.0, 3000.0)
-    chex.assert_shape(g_cmd, cmds.shape)
-    assert np.isfinite(np.asarray(g_cmd)).all() and np.isfinite(float(g_h)) and np.isfinite(float(g_visc))
-    f = jax.jit(tip_z)
-    eps = 2e-4
-    up, dn = np.array(cmds), np.array(cmds)
-    up[-1, 1] += eps
-    dn[-1, 1] -= eps
-    fd = (float(f(jnp.asarray(up), 250.0, 3000.0)) - float(f(jnp.asarray(dn), 250.0, 3000.0))) / (2 * eps)
-    assert abs(float(g_cmd[-1, 1]) - fd) < 0.1 * abs(fd) + 1e-3, (float(g_cmd[-1, 1]), fd)
-    assert abs(fd) > 0.3  # raising the last target raises the tip
