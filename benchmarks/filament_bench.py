@@ -125,21 +125,24 @@ def main(argv=None):
     ap.add_argument("--batch", type=int, default=8, help="vmapped PLA parameter sets")
     ap.add_argument("--total-substeps", type=int, default=2000, help="substeps per run (6 commands)")
     ap.add_argument("--total-substeps-large", type=int, default=None,
-                    help="substeps per run for N >= 200 (default: same as --total-substeps)")
+                    help="substeps per run for N >= --large-n (default: same as --total-substeps)")
+    ap.add_argument("--large-n", type=int, default=200, help="N from which --total-substeps-large applies")
     ap.add_argument("--repeats", type=int, default=1, help="timed calls after the first (min is kept)")
     ap.add_argument("--out", default="runs/bench/filament_bench.json")
     args = ap.parse_args(argv)
     info = machine()
     print("machine:", info, flush=True)
-    results = []
-    for n in args.n:
-        total = args.total_substeps_large if (n >= 200 and args.total_substeps_large) else args.total_substeps
-        results.append(bench_one(n, total, args.batch, args.repeats))
-    print(table(results))
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    out.write_text(json.dumps({"machine": info, "speed_m_s": SPEED, "segment_length_m": SEGMENT_LENGTH,
-                               "n_commands": N_COMMANDS, "results": results}, indent=2))
+    results = []
+    for n in args.n:
+        large = n >= args.large_n and args.total_substeps_large
+        total = args.total_substeps_large if large else args.total_substeps
+        results.append(bench_one(n, total, args.batch, args.repeats))
+        # written after every N so a long run keeps what it measured
+        out.write_text(json.dumps({"machine": info, "speed_m_s": SPEED, "segment_length_m": SEGMENT_LENGTH,
+                                   "n_commands": N_COMMANDS, "argv": vars(args), "results": results}, indent=2))
+    print(table(results))
     print("wrote", out)
 
 
