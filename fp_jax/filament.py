@@ -151,11 +151,7 @@ def mjcf(cfg: SimConfig, pla: PLA = PLA()) -> str:
         )
     return f"""<mujoco model="fp_jax_filament">
   <option timestep="{cfg.dt_max}" gravity="0 0 0" integrator="implicitfast" solver="Newton"
-          iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}">
-    <!-- refsafe (timeconst >= 2 dt) is off: dt_max already keeps dt <= timeconst / 4, and its
-         max(timeconst, 2 dt) makes reverse-mode gradients through a traced dt NaN. -->
-    <flag refsafe="disable"/>
-  </option>
+          iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}"/>
   <worldbody>
     <light pos="0 -0.3 0.3" dir="0 1 -1"/>
     <geom name="bed" type="plane" pos="0 0 {bed_z}" size="0.3 0.3 0.01" contype="0" conaffinity="1" {stiff}

@@ -224,20 +224,24 @@ def test_cold_cantilever_matches_beam_theory():
 def test_no_nan_random_commands_large_n():
     """Test 7: no NaN/Inf for random commands inside workspace and speed limits, N = 200."""
     n = 200
-    sim = F.build(F.SimConfig(n_segments=n, segment_length=1.0e-3, substeps=40))
+    sim = F.build(F.SimConfig(n_segments=n, segment_length=1.0e-3, substeps=160))
     pla = F.PLA(extrusion_speed=0.01)
     rng = np.random.default_rng(0)
-    pts = np.stack([rng.uniform(-0.01, 0.03, 12), np.sort(rng.uniform(0.002, 0.045, 12))], -1)
-    v = rng.uniform(0.3, 3.0, (12, 1)) * pla.extrusion_speed
+    # random moves of up to 3 mm inside the workspace at 0.75-1.5 ve (the env's limits), so
+    # dt = |dp| / v / substeps stays <= dt_max
+    steps = rng.uniform(-1.0, 1.0, (8, 2)) * np.array([0.003, 0.0015]) + np.array([0.0, 0.0015])
+    pts = np.cumsum(steps, 0)
+    v = rng.uniform(0.75, 1.5, (8, 1)) * pla.extrusion_speed
     cmds = np.concatenate([pts, v], -1).astype(np.float32)
 
     @jax.jit
     def run(sim_, pla_, c):
         s = F.print_path(sim_, pla_, F.init(sim_, pla_, jnp.zeros(2)), c)
-        return F.settle(sim_, pla_, s, 1.0, substeps=100)
+        return F.settle(sim_, pla_, s, 1.0)
 
     s = run(sim, pla, cmds)
     for leaf in jax.tree_util.tree_leaves(s):
         if jnp.issubdtype(leaf.dtype, jnp.floating):
             assert bool(jnp.isfinite(leaf).all())
-    assert int(s.n_active) > 20
+    assert int(s.n_active) > 10
+    assert not bool(s.dt_exceeded)
