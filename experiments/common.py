@@ -13,10 +13,9 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import jax  # noqa: E402
-import jax.numpy as jnp  # noqa: E402
 import numpy as np  # noqa: E402
 
-from fp_jax import ddpg, env as env_lib, train  # noqa: E402
+from fp_jax import ddpg, train  # noqa: E402
 from fp_jax.jax_setup import enable_compilation_cache  # noqa: E402
 
 
@@ -97,7 +96,7 @@ def figures(out: Path, cfg, env, params, metrics, rewards):
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    from fp_jax import camera as cam_lib, curves
+    from fp_jax import curves
 
     # Fig. 7/8: average episode reward, median and spread over seeds
     fig, ax = plt.subplots(figsize=(5, 3.5))
@@ -137,4 +136,3 @@ def figures(out: Path, cfg, env, params, metrics, rewards):
     fig.tight_layout()
     fig.savefig(out / "episodes.png", dpi=120)
     plt.close(fig)
-    del cam_lib

@@ -345,7 +345,6 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     cfg = sim.cfg
     n, l = cfg.n_segments, cfg.segment_length
     idx = jnp.arange(n)
-    f32 = jnp.float32
 
     # --- extrusion: mass leaves the nozzle at ve; a segment is emitted per l of nozzle travel
     travel = _norm(p_new - state.nozzle)
@@ -355,7 +354,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     due = extruding & (path >= l)
     emit = due & (state.n_active < n)
     k = jnp.minimum(state.n_active, n - 1)
-    starts, ends = segment_ends(state, l / 2)
+    _, ends = segment_ends(state, l / 2)
     p0 = jnp.where(state.n_active > 0, ends[jnp.maximum(state.n_active - 1, 0)], state.start)
     chord = p_new - p0
     dist = _norm(chord)
@@ -438,7 +437,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     gaps = _norm(s2[1:] - e2[:-1])
     gap = jnp.max(jnp.where(idx[1:] < n_active, gaps, 0.0))
     return state.replace(
-        nozzle=p_new.astype(f32),
+        nozzle=p_new.astype(jnp.float32),
         path_since_emit=path,
         mass_pending=pending,
         extruded_mass=state.extruded_mass + dm,
