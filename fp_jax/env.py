@@ -178,7 +178,7 @@ class PrintEnv:
         hi = jnp.array([ws.x_max, ws.z_max])
         p = jnp.clip(a[:2], lo, hi)
         d = p - p0
-        dist = jnp.sqrt(jnp.sum(d * d) + 1e-30)
+        dist = filament.safe_norm(d)
         lmax = self.step_length_max
         p = jnp.where(dist > lmax, p0 + d * (lmax / dist), p)
         v = jnp.clip(a[2], self.v_min_frac * self.ve, self.v_max_frac * self.ve)

@@ -236,8 +236,8 @@ def init(sim: Filament, pla: PLA, start_xz, key: jax.Array | None = None) -> Fil
     return FilamentState(
         data=d,
         active=jnp.zeros(n, bool),
-        temperature=jnp.full(n, pla.t_extrude, jnp.float32) * 1.0,
-        radius=jnp.full(n, pla.nozzle_radius, jnp.float32) * 1.0,
+        temperature=jnp.full(n, pla.t_extrude, jnp.float32),
+        radius=jnp.full(n, pla.nozzle_radius, jnp.float32),
         mass=z,
         birth_time=z,
         rest_angle=z,
@@ -309,7 +309,7 @@ def centre_line(sim: Filament, state: FilamentState) -> jax.Array:
 
     Nodes of inactive segments repeat the last active node (zero-length, masked segments).
     """
-    s, e = segment_ends(state, sim.cfg.segment_length / 2)
+    _, e = segment_ends(state, sim.cfg.segment_length / 2)
     nodes = jnp.concatenate([state.start[None], e], 0)
     idx = jnp.minimum(jnp.arange(sim.cfg.n_segments + 1), state.n_active)
     return nodes[idx]
@@ -320,7 +320,7 @@ def segment_mask(state: FilamentState) -> jax.Array:
     return state.active
 
 
-def _norm(v, axis=-1):
+def safe_norm(v, axis=-1):
     """Euclidean norm with a finite gradient at 0 (a plain norm's is NaN there)."""
     return jnp.sqrt(jnp.sum(v * v, axis=axis) + 1e-30)
 
@@ -347,7 +347,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     idx = jnp.arange(n)
 
     # --- extrusion: mass leaves the nozzle at ve; a segment is emitted per l of nozzle travel
-    travel = _norm(p_new - state.nozzle)
+    travel = safe_norm(p_new - state.nozzle)
     dm = jnp.where(extruding, pla.density * pla.nozzle_area * pla.extrusion_speed * dt, 0.0)
     path = state.path_since_emit + jnp.where(extruding, travel, 0.0)
     pending = state.mass_pending + dm
@@ -357,7 +357,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     _, ends = segment_ends(state, l / 2)
     p0 = jnp.where(state.n_active > 0, ends[jnp.maximum(state.n_active - 1, 0)], state.start)
     chord = p_new - p0
-    dist = _norm(chord)
+    dist = safe_norm(chord)
     u = jnp.where(dist > 1e-9, chord / jnp.maximum(dist, 1e-9), jnp.array([0.0, 1.0]))
     _, _, a = _poses(state)
     ang = jnp.arctan2(u[1], u[0])
@@ -434,7 +434,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
 
     state = state.replace(data=d, rest_angle=rest, stiffness=k_new, hold_point=hold_world)
     s2, e2 = segment_ends(state, l / 2)
-    gaps = _norm(s2[1:] - e2[:-1])
+    gaps = safe_norm(s2[1:] - e2[:-1])
     gap = jnp.max(jnp.where(idx[1:] < n_active, gaps, 0.0))
     return state.replace(
         nozzle=p_new.astype(jnp.float32),
@@ -456,7 +456,7 @@ def step(sim: Filament, pla: PLA, state: FilamentState, command) -> FilamentStat
     command = jnp.asarray(command, jnp.float32)
     target, v = command[:2], jnp.maximum(command[2], 1e-6)
     p0 = state.nozzle
-    duration = _norm(target - p0) / v
+    duration = safe_norm(target - p0) / v
     ks = sim.cfg.substeps
     dt = duration / ks
     fr = jnp.arange(1, ks + 1, dtype=jnp.float32) / ks
