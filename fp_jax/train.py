@@ -108,20 +108,28 @@ def make_learn(config: TrainConfig):
     return learn
 
 
+def explore(ddpg_state: DDPGState, ou: noise.OUState, key: jax.Array, obs: jax.Array,
+            feedforward: jax.Array, hyper: Hyper):
+    """Behaviour policy of Eq. 9: a = a_r,t + scale * clip(mu(s_bar) + N_t, -1, 1).
+
+    Returns (action in action units (m, m, m/s), normalised correction c, new OU state). The
+    stored/critic action is c, the correction actually commanded, kept in the actor's range
+    [-1, 1] (the env or the rig's safety layer may still clip the full action to its limits).
+    Shared by `train_step` and the hardware loop, so both explore identically."""
+    ou = noise.step(ou, key, hyper.theta, hyper.sigma, hyper.noise_dt)
+    c = jnp.clip(ddpg.act_normalised(ddpg_state, obs) + ou.x, -1.0, 1.0)
+    return feedforward + ddpg_state.action_scale * c, c, ou
+
+
 def make_train_step(config: TrainConfig, env, hyper: Hyper):
     """Returns `train_step(train_state, key) -> (train_state, metrics)` for one env step."""
     learn = make_learn(config)
-    scale = jnp.asarray(env.action_scale, jnp.float32)
 
     def train_step(ts: TrainState, key: jax.Array):
         k_noise, k_learn = jax.random.split(key)
         s = ts.env_state
         ff = env.feedforward(s)
-        ou = noise.step(ts.noise, k_noise, hyper.theta, hyper.sigma, hyper.noise_dt)
-        # The stored/critic action is the normalised correction actually commanded, kept in
-        # the actor's range [-1, 1] (the env may still clip the full action to its limits).
-        c = jnp.clip(ddpg.act_normalised(ts.ddpg, s.obs) + ou.x, -1.0, 1.0)
-        action = ff + scale * c
+        action, c, ou = explore(ts.ddpg, ts.noise, k_noise, s.obs, ff, hyper)
         s_next = env.step(s, action)
         tr = Transition(
             obs=s.obs,
