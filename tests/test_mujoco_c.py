@@ -1,0 +1,135 @@
+"""C MuJoCo port of the strand model (fp_jax.mujoco_c) against the MJX model, plus behaviour checks.
+
+Tolerance of the MJX comparison: the two runs share MJCF, parameters and equations but not the
+arithmetic (float32 MJX vs float64 C) nor the constraint solver implementation (MJX's vs C
+MuJoCo's Newton + line search, 1 iteration each). Measured on this short print (N=12, 2 mm
+segments, 4 moves, 0.5 s settle): max centre-line node difference 0.043 mm (0.3 % of the 15 mm
+strand, 0.17 px of the 4 px/mm camera), temperatures within 1e-3 K, radii within 2e-7 relative.
+The test allows 0.1 mm (0.4 px): well below what the camera resolves, and ~10x below the
+physics the test would catch if it drifted (a 10 % change of h_conv alone moves the tip by more,
+see `test_cooling_changes_sag`).
+"""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fp_jax import filament as F
+from fp_jax import mujoco_c as C
+
+CFG = F.SimConfig(n_segments=12, segment_length=2e-3, substeps=100)
+PLA = F.PLA(extrusion_speed=0.01)
+CMDS = np.array(
+    [[0.002, 0.004, 0.01], [0.003, 0.008, 0.01], [0.005, 0.012, 0.01], [0.006, 0.016, 0.012]], np.float32
+)
+SETTLE_S = 0.5
+NODE_TOL_M = 1e-4
+
+
+@jax.jit
+def _mjx_print(sim, pla, cmds):
+    s_end = F.print_path(sim, pla, F.init(sim, pla, jnp.zeros(2)), cmds)
+    return s_end, F.settle(sim, pla, s_end, SETTLE_S)
+
+
+@pytest.fixture(scope="module")
+def runs():
+    sim = F.build(CFG, PLA)
+    m_end, m_set = jax.device_get(_mjx_print(sim, PLA, jnp.asarray(CMDS)))
+    c = C.CFilament(CFG, PLA, (0.0, 0.0))
+    c.print_path(CMDS)
+    c_end = {k: np.copy(getattr(c, k)) for k in ("active", "radius", "temperature", "mass", "hold_point")}
+    c_end["nodes"] = c.centre_line()
+    c_end["holding"] = c.holding
+    c.settle(SETTLE_S)
+    return sim, (m_end, m_set), c_end, c
+
+
+def test_matches_mjx_while_printing(runs):
+    sim, (m_end, _), c_end, _ = runs
+    nodes_m = np.asarray(F.centre_line(sim, m_end))
+    assert int(m_end.n_active) == int(c_end["active"].sum()) == 8
+    np.testing.assert_array_equal(np.asarray(m_end.active), c_end["active"])
+    assert bool(m_end.holding) and c_end["holding"]
+    err = np.max(np.abs(nodes_m - c_end["nodes"]))
+    assert err < NODE_TOL_M, f"centre lines differ by {err * 1e3:.3f} mm while printing"
+    np.testing.assert_allclose(np.asarray(m_end.radius), c_end["radius"], rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(m_end.temperature), c_end["temperature"], atol=1e-2)
+    np.testing.assert_allclose(np.asarray(m_end.hold_point), c_end["hold_point"], atol=1e-6)
+
+
+def test_matches_mjx_after_settle(runs):
+    sim, (_, m_set), _, c = runs
+    nodes_m = np.asarray(F.centre_line(sim, m_set))
+    err = np.max(np.abs(nodes_m - c.centre_line()))
+    assert err < NODE_TOL_M, f"centre lines differ by {err * 1e3:.3f} mm after settling"
+    assert not bool(m_set.holding) and not c.holding
+    np.testing.assert_allclose(float(m_set.extruded_mass), c.extruded_mass, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(m_set.mass), c.mass, rtol=1e-5, atol=1e-12)
+    np.testing.assert_allclose(np.asarray(m_set.temperature), c.temperature, atol=1e-2)
+    np.testing.assert_allclose(float(m_set.time), c.time, rtol=1e-5)
+    assert int(m_set.overflow) == c.overflow == 0
+    assert bool(m_set.dt_exceeded) == bool(c.dt_exceeded)
+    # the strand has cooled and set: it did not fall onto the bed or blow up
+    assert np.all(np.isfinite(c.centre_line()))
+    assert c.centre_line()[c.n_active, 1] > 0.012
+
+
+def test_mass_conserved_and_counted(runs):
+    *_, c = runs
+    assert c.substeps_done == len(CMDS) * CFG.substeps + int(np.ceil(SETTLE_S / CFG.dt_max))
+    np.testing.assert_allclose(c.mass[c.active].sum() + c.mass_pending, c.extruded_mass, rtol=1e-9)
+    expected = PLA.density * np.pi * PLA.nozzle_radius**2 * PLA.extrusion_speed * (c.time - SETTLE_S)
+    np.testing.assert_allclose(c.extruded_mass, expected, rtol=1e-6)
+
+
+def test_to_filament_state_roundtrip(runs):
+    sim, (m_end, _), _, c = runs
+    like = F.init(sim, PLA, jnp.zeros(2))
+    fs = c.to_filament_state(like)
+    chex.assert_trees_all_equal_shapes_and_dtypes(fs, like)
+    nodes = jax.jit(F.centre_line)(sim, fs)
+    chex.assert_shape(nodes, (CFG.n_segments + 1, 2))
+    np.testing.assert_allclose(np.asarray(nodes), c.centre_line(), atol=1e-6)
+    with pytest.raises(ValueError, match="segments"):
+        c.to_filament_state(F.init(F.build(F.SimConfig(n_segments=5)), PLA, jnp.zeros(2)))
+
+
+def test_cooling_changes_sag():
+    """Slower cooling (still air) leaves the strand soft for longer: after the nozzle lets go it
+    moves much further from the commanded end point than with a fan (C model on its own)."""
+    k = np.arange(1, 5)
+    cmds = np.stack([0.004 * k, 0.004 * k, np.full(4, 0.01)], -1)  # 45 degrees: gravity bends it
+    dev = {}
+    for h in (30.0, 250.0):
+        c = C.CFilament(CFG, F.PLA(extrusion_speed=0.01, h_conv=h), (0.0, 0.0))
+        c.print_path(cmds, settle_s=SETTLE_S)
+        dev[h] = np.linalg.norm(c.centre_line()[c.n_active] - cmds[-1, :2])
+        assert np.all(c.temperature[c.active] < F.PLA().t_extrude)
+    # measured: 21 mm (still air, the soft strand folds over) vs 2.6 mm (fan)
+    assert dev[30.0] > 3 * dev[250.0] and dev[250.0] > 10 * NODE_TOL_M, dev
+
+
+def test_overflow_when_strand_is_full():
+    cfg = F.SimConfig(n_segments=3, segment_length=2e-3, substeps=50)
+    c = C.CFilament(cfg, PLA, (0.0, 0.0))
+    c.step([0.0, 0.012, 0.01])  # 12 mm of travel = 6 segments, 3 fit
+    assert c.n_active == 3 and c.overflow == 3
+
+
+def test_bad_input_raises():
+    c = C.CFilament(F.SimConfig(n_segments=3, substeps=5), PLA)
+    with pytest.raises(ValueError, match="finite"):
+        c.step([0.0, np.nan, 0.01])
+    with pytest.raises(ValueError, match="3 finite"):
+        c.step([0.0, 0.01])
+    with pytest.raises(ValueError, match="duration"):
+        c.settle(0.0)
+    with pytest.raises(ValueError, match="start_xz"):
+        c.reset((0.0,))
+    with pytest.raises(ValueError, match="scalar"):
+        C.CFilament(F.SimConfig(n_segments=3), F.PLA(extrusion_speed=jnp.array([0.01, 0.02])))
+    with pytest.raises(ValueError, match="n_segments"):
+        C.CFilament(F.SimConfig(n_segments=1), PLA)
