@@ -1,0 +1,586 @@
+"""The hardware printing loop (Algorithm 1 on a rig): calibrate the camera, then per episode and
+step frame -> OpenCV state -> augmented state -> the jitted behaviour policy of simulation ->
+clipped, checked command -> arm; store the transition and run the same jitted DDPG update as
+`train.make_train`. Checkpoints after every episode; `resume` continues bit-exactly.
+
+The rig is any object with `arm`, `extruder` and `camera` attributes implementing the protocols
+of `fp_jax.hardware.protocols` (`Rig` bundles a G-code rig and an OpenCV camera; `SimRig` is the
+simulated one). Optional: `limits` (`safety.Limits`, default `Limits()`), `clear_bed()` (then
+the bed is cleared automatically between episodes instead of asking the operator) and
+`wait(seconds)` (cooling time; default `time.sleep`).
+
+Same numbers as simulation: the agent's functions are those of `fp_jax.train` (`explore`, the
+Eq. 9 behaviour policy, and `make_learn`, the k DDPG updates of `train_step`), the observation
+is concat(s, ref_state[t]) / H as in `fp_jax.env`, references and reference images come from
+`env.make_params(camera=<calibrated camera>)`, the reward is `fp_jax.reward.correlation_reward`
+of the Canny edge image, and the random keys are split exactly as in `train.make_train` (so a
+run on the simulated rig with the training plant follows the simulated training up to the
+difference between OpenCV and the soft rasteriser).
+
+Action handling (documented behaviour):
+- a non-finite policy action (NaN/inf: the policy diverged) is refused: `UnsafeCommand`, nothing
+  is sent, the run stops (with the usual stop / checkpoint / message);
+- a finite action is clipped learner-side *before* it is sent, by the env's own
+  `PrintEnv.clip_action` (workspace box, longest step, [v_min_frac, v_max_frac] * ve: exactly
+  what the policy met in simulation) and then by `safety.clip_action` to the rig's limits; the
+  per-step `clipped` flags are logged. The stored action is the normalised correction c, as in
+  `train_step`;
+- the driver (`arm.move_to`) refuses anything still outside the rig's limits (`check_move`);
+  nothing is ever clamped on the wire.
+
+Failures (SerialTimeout, FirmwareError, CameraError, UnsafeCommand, KeyboardInterrupt, any
+exception): stop the extruder, stop the arm, make sure the last *completed* episode is
+checkpointed (never a half-finished one), and raise `LoopFailure` whose message says what
+failed and where the checkpoint is.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import functools
+import json
+import math
+import time
+import types
+from pathlib import Path
+from typing import Any, Callable
+
+import jax
+import jax.numpy as jnp
+import numpy as np
+from flax import struct
+
+from fp_jax import checkpoint, curves, ddpg, filament, noise, replay, reward, train
+from fp_jax.camera import CalibrationResult, Camera, calibrate, detect_nozzle_tip, make_camera
+from fp_jax.env import PrintEnv
+from fp_jax.hardware.safety import CameraError, Limits, UnsafeCommand
+from fp_jax.hardware.safety import clip_action as clip_to_limits
+from fp_jax.replay import Transition
+from fp_jax.vision import VisionConfig, VisionStatus, extract_state, extract_state_from_crop
+
+CURVES: dict[str, Callable[[], curves.Curve]] = {
+    "leaning_line": curves.leaning_line,
+    "semicircle": curves.semicircle,
+    "s_curve": curves.s_curve,
+}
+
+
+@dataclasses.dataclass(frozen=True)
+class LoopConfig:
+    """Settings of a hardware run (lengths in metres, speeds m/s, temperatures deg C).
+
+    episodes: episodes to have completed at the end (a resumed run continues up to it).
+    curve, n_steps, ve, settle_s: the task, used when `run` gets no env (see `make_env`).
+    hyper, train: the DDPG hyperparameters and static settings (TrainConfig.n_episodes is
+      ignored: `episodes` counts here).
+    seed: the run's PRNG seed (split exactly as in `train.make_train`).
+    out_dir / name: metrics.json, reward_curve.png, episodes.png and the final crop of every
+      episode go to out_dir/name/; checkpoints to checkpoint_dir (default out_dir/name/checkpoints).
+    resume: continue from the newest checkpoint in checkpoint_dir (fresh start if none).
+    load_policy: a checkpoint directory whose "ddpg" item (a policy trained in simulation, see
+      `save_policy`, or another run's checkpoint) initialises the agent (ignored when resuming).
+    learn: run the DDPG updates (False: run the policy, exploring per `hyper`, without learning).
+    calibration_points: (x, z) nozzle positions for Eq. 11; four by default so that the
+      least-squares residual can reveal a bad detection (three are exactly determined).
+    calibration_max_px: refuse a calibration whose largest residual exceeds this (pixels).
+    travel_speed_m_s: speed of non-printing moves (calibration, to the start point).
+    temp_c: heater set point.
+    operator_prompt: True: ask the operator to clear the bed before each episode; False: call
+      the rig's `clear_bed()`; None: prompt unless the rig has `clear_bed()`.
+    keep_checkpoints: newest checkpoints kept.
+    """
+
+    name: str = "hardware"
+    episodes: int = 10
+    curve: str = "leaning_line"
+    n_steps: int = 10
+    ve: float = 0.01
+    settle_s: float = 3.0
+    hyper: ddpg.Hyper = ddpg.Hyper()
+    train: train.TrainConfig = train.TrainConfig()
+    seed: int = 0
+    out_dir: str = "runs"
+    checkpoint_dir: str | None = None
+    resume: bool = False
+    load_policy: str | None = None
+    learn: bool = True
+    calibration_points: tuple = ((0.0, 0.01), (0.02, 0.01), (0.01, 0.03), (0.0, 0.025))
+    calibration_max_px: float = 1.0
+    travel_speed_m_s: float = 0.01
+    temp_c: float = 210.0
+    operator_prompt: bool | None = None
+    keep_checkpoints: int = 3
+    figures: bool = True
+    vision: VisionConfig = VisionConfig()
+
+    def __post_init__(self):
+        if not (isinstance(self.episodes, int) and self.episodes >= 1):
+            raise ValueError(f"LoopConfig.episodes must be an int >= 1, got {self.episodes!r}")
+        if self.curve not in CURVES:
+            raise ValueError(f"LoopConfig.curve must be one of {sorted(CURVES)}, got {self.curve!r}")
+        pts = np.asarray(self.calibration_points, np.float64)
+        if pts.ndim != 2 or pts.shape[1] != 2 or pts.shape[0] < 3 or not np.isfinite(pts).all():
+            raise ValueError(
+                f"LoopConfig.calibration_points must be >= 3 finite (x, z) pairs, got {self.calibration_points!r}"
+            )
+        for name in ("travel_speed_m_s", "calibration_max_px", "settle_s", "temp_c"):
+            v = getattr(self, name)
+            if not (math.isfinite(v) and v >= 0) or (name == "travel_speed_m_s" and v <= 0):
+                raise ValueError(f"LoopConfig.{name} must be finite and positive, got {v!r}")
+        if not (isinstance(self.keep_checkpoints, int) and self.keep_checkpoints >= 1):
+            raise ValueError(f"LoopConfig.keep_checkpoints must be an int >= 1, got {self.keep_checkpoints!r}")
+
+    @property
+    def checkpoint_path(self) -> Path:
+        return Path(self.checkpoint_dir) if self.checkpoint_dir else Path(self.out_dir) / self.name / "checkpoints"
+
+
+def make_env(config: LoopConfig) -> PrintEnv:
+    """The PrintEnv of the task named in `config` (curve, n_steps, ve, settle_s)."""
+    return PrintEnv(curve=CURVES[config.curve](), n_steps=config.n_steps, ve=config.ve, settle_s=config.settle_s)
+
+
+@struct.dataclass
+class LoopState:
+    """What a run carries between episodes besides the DDPG state (all checkpointed)."""
+
+    buffer: replay.ReplayBuffer
+    noise: noise.OUState
+    key: jax.Array  # raw uint32 PRNG key for the next episode
+    episode: jax.Array  # int32, episodes completed
+    camera_A: jax.Array  # (2, 3) calibrated Eq. 11 matrix
+
+
+@dataclasses.dataclass
+class Rig:
+    """A real rig: an arm and extruder (e.g. `open_gcode_rig(...)`'s) and a camera."""
+
+    arm: Any
+    extruder: Any
+    camera: Any
+    limits: Limits = Limits()
+
+    def close(self) -> None:
+        for part in (self.camera, getattr(self.arm, "conn", None)):
+            try:
+                if part is not None:
+                    part.close()
+            except Exception:  # noqa: BLE001 - closing is best effort
+                pass
+
+
+class LoopFailure(RuntimeError):
+    """The run stopped on a failure; the rig was stopped and the last completed episode is
+    checkpointed. `cause` is the original exception, `checkpoint_step` the saved step (or None
+    when no checkpoint could be written)."""
+
+    def __init__(self, message: str, cause: BaseException, checkpoint_step: int | None):
+        super().__init__(message)
+        self.cause = cause
+        self.checkpoint_step = checkpoint_step
+
+
+@dataclasses.dataclass
+class LoopResult:
+    """Outcome of `run`: the final agent and buffer, per-episode metrics and the calibration."""
+
+    ddpg: ddpg.DDPGState
+    state: LoopState
+    history: list[dict]
+    camera: Camera
+    calibration: CalibrationResult | None  # None when the calibration came from a checkpoint
+    params: Any  # EnvParams with the calibrated camera's references
+    out_dir: Path
+    checkpoint_dir: Path
+
+
+# --------------------------------------------------------------------------- jitted pieces
+# (module-level jits: compiled once per shape signature and shared by every run in a process)
+
+_explore = jax.jit(train.explore)
+_add = jax.jit(replay.add)
+_reward = jax.jit(reward.correlation_reward)
+
+
+@functools.lru_cache(maxsize=8)
+def _learn_fn(config: train.TrainConfig):
+    """The jitted `train.make_learn(config)` (a compile cache keyed by the static config)."""
+    return jax.jit(train.make_learn(config))
+
+
+@jax.jit
+def _obs(params, s, t):
+    """obs = concat(s, ref_state[t]) / H, as in `PrintEnv._observe`."""
+    return jnp.concatenate([jnp.asarray(s, jnp.float32), params.ref_state[t]]) / params.camera.height
+
+
+@functools.partial(jax.jit, static_argnums=(0, 1))
+def _clip(env: PrintEnv, limits: Limits, params, nozzle, t, action):
+    """The env's own clip (`PrintEnv.clip_action`, on a view with the measured nozzle position),
+    then the rig's limits. Returns (command (3,), clipped flags (3,))."""
+    view = types.SimpleNamespace(params=params, strand=types.SimpleNamespace(nozzle=nozzle), t=t)
+    a, flags = env.clip_action(view, action)
+    b = clip_to_limits(limits, a)
+    return b, flags | (b != a)
+
+
+def _fresh(env: PrintEnv, config: LoopConfig):
+    """(DDPGState, LoopState) of a new run, keys split as in `train.make_train`."""
+    k_init, _k_env, k_run = jax.random.split(jax.random.PRNGKey(config.seed), 3)
+    d = ddpg.init(k_init, env.obs_dim, env.act_dim, config.hyper, config.train.net, env.action_scale)
+    example = Transition(
+        obs=jnp.zeros((env.obs_dim,), jnp.float32),
+        action=jnp.zeros((env.act_dim,), jnp.float32),
+        reward=jnp.float32(0),
+        next_obs=jnp.zeros((env.obs_dim,), jnp.float32),
+        done=jnp.float32(0),
+    )
+    ls = LoopState(
+        buffer=replay.init(config.train.buffer_capacity, example),
+        noise=noise.init((env.act_dim,)),
+        key=k_run,
+        episode=jnp.int32(0),
+        camera_A=jnp.zeros((2, 3), jnp.float32),
+    )
+    return d, ls
+
+
+# --------------------------------------------------------------------------- checkpoints
+
+
+def save_policy(directory, policy: ddpg.DDPGState, meta: dict | None = None, step: int = 0) -> Path:
+    """Save a policy (e.g. `TrainState.ddpg` of a simulated training) for `load_policy`."""
+    return checkpoint.save(directory, step, {"ddpg": policy}, meta or {})
+
+
+def load_policy(directory, template: ddpg.DDPGState) -> ddpg.DDPGState:
+    """The "ddpg" item of the newest checkpoint in `directory` (a policy or a loop run)."""
+    _, items, _ = checkpoint.restore(directory, {"ddpg": template})
+    return items["ddpg"]
+
+
+def _save(config: LoopConfig, d, ls: LoopState, history: list[dict], env: PrintEnv) -> int:
+    step = int(ls.episode)
+    meta = {"episodes": history, "config": _config_record(config, env)}
+    checkpoint.save(config.checkpoint_path, step, {"ddpg": d, "loop": ls}, meta, keep=config.keep_checkpoints)
+    return step
+
+
+def _config_record(config: LoopConfig, env: PrintEnv) -> dict:
+    return {
+        "name": config.name,
+        "seed": config.seed,
+        "curve": env.curve.name,
+        "n_steps": env.n_steps,
+        "ve_m_s": env.ve,
+        "settle_s": env.settle_s,
+        "hyper": {k: float(v) for k, v in dataclasses.asdict(config.hyper).items()},
+        "learn": config.learn,
+    }
+
+
+# --------------------------------------------------------------------------- rig helpers
+
+
+def _stop(rig) -> list[str]:
+    """Stop extruder then arm; never raises. Returns the problems met (for the message)."""
+    problems = []
+    for part in ("extruder", "arm"):
+        try:
+            getattr(rig, part).stop()
+        except Exception as e:  # noqa: BLE001 - stopping is best effort
+            problems.append(f"{part}.stop() failed: {e}")
+    return problems
+
+
+def _vision(frame, camera: Camera, tip_xz, cfg: VisionConfig):
+    frame = np.asarray(frame)
+    n = cfg.crop_size
+    if frame.shape[:2] == (n, n):
+        return extract_state_from_crop(frame, camera, tip_xz, cfg)
+    return extract_state(frame, camera, tip_xz, cfg)
+
+
+def calibrate_rig(rig, config: LoopConfig) -> CalibrationResult:
+    """Eq. 11 from the rig: move the nozzle to each calibration point, detect its tip in the
+    frame, solve the affine camera. Refuses (ValueError) when the tip is not found or the
+    largest residual exceeds `config.calibration_max_px`."""
+    cfg = config.vision
+    world, image = [], []
+    for k, (x, z) in enumerate(config.calibration_points):
+        rig.arm.move_to(float(x), float(z), config.travel_speed_m_s)
+        xz = rig.arm.position()
+        frame = np.asarray(rig.camera.read())
+        det = detect_nozzle_tip(frame)
+        if not det.found:
+            raise ValueError(f"calibration: nozzle tip not found at point {k} ({x}, {z}) m: {det.message}")
+        uv = np.asarray(det.uv, np.float64)
+        if frame.shape[:2] != (cfg.crop_size, cfg.crop_size):  # full frame: to crop pixels
+            uv = uv - [cfg.crop_col0, cfg.crop_row0]
+        world.append(xz)
+        image.append(uv)
+    cal = calibrate(np.asarray(world), np.asarray(image), height=cfg.crop_size, width=cfg.crop_size)
+    if cal.max_px > config.calibration_max_px:
+        raise ValueError(
+            f"calibration refused: largest residual {cal.max_px:.3g} px > {config.calibration_max_px:g} px "
+            f"(residuals {np.round(cal.residuals_px, 3).tolist()} px): a tip detection is off"
+        )
+    return cal
+
+
+def _prepare_bed(rig, config: LoopConfig, episode: int, prompt: Callable[[str], Any]):
+    auto = hasattr(rig, "clear_bed") if config.operator_prompt is None else not config.operator_prompt
+    if auto:
+        rig.clear_bed()
+    else:
+        prompt(f"Episode {episode}: clear the bed, then press Enter (Ctrl-C aborts) ")
+
+
+# --------------------------------------------------------------------------- the loop
+
+
+def run(rig, config: LoopConfig, env: PrintEnv | None = None, policy: ddpg.DDPGState | None = None,
+        prompt: Callable[[str], Any] = input, log: Callable[[str], Any] = print) -> LoopResult:
+    """Run (or resume) `config.episodes` episodes on `rig` (see the module docstring).
+
+    env: the task (default `make_env(config)`). policy: initial agent (e.g. a simulated
+    training's `TrainState.ddpg`; ignored when resuming). prompt / log: operator I/O.
+    Raises `LoopFailure` after stopping the rig on any failure; ValueError for bad settings.
+    """
+    env = make_env(config) if env is None else env
+    limits = getattr(rig, "limits", Limits())
+    ckpt = config.checkpoint_path
+    out = Path(config.out_dir) / config.name
+    out.mkdir(parents=True, exist_ok=True)
+    learn = _learn_fn(config.train)
+    d, ls = _fresh(env, config)
+    history: list[dict] = []
+    cal = None
+
+    if config.resume and checkpoint.latest_step(ckpt) is not None:
+        step, items, meta = checkpoint.restore(ckpt, {"ddpg": d, "loop": ls})
+        d, ls, history = items["ddpg"], items["loop"], list(meta.get("episodes", []))
+        log(f"[{config.name}] resumed from {ckpt} at episode {step}")
+    else:
+        if checkpoint.latest_step(ckpt) is not None:
+            raise ValueError(f"{ckpt} already holds checkpoints: pass resume=True (--resume) or another directory")
+        if policy is None and config.load_policy:
+            policy = load_policy(config.load_policy, d)
+        if policy is not None:
+            if jax.tree_util.tree_structure(policy) != jax.tree_util.tree_structure(d):
+                raise ValueError("the loaded policy has other networks than config.train.net / the env's dims")
+            if not np.allclose(np.asarray(policy.action_scale), np.asarray(env.action_scale)):
+                raise ValueError(
+                    f"the policy's action_scale {np.asarray(policy.action_scale)} differs from the env's "
+                    f"{np.asarray(env.action_scale)}: it was trained for another correction range"
+                )
+            d = policy
+    saved_step = checkpoint.latest_step(ckpt) if config.resume else None
+    last = (d, ls)  # state at the end of the last completed episode
+
+    progress = {"where": "setup"}  # what the run is doing, for the failure message
+    try:
+        if int(ls.episode) == 0 and not np.any(np.asarray(ls.camera_A)):
+            progress["where"] = "camera calibration"
+            cal = calibrate_rig(rig, config)
+            camera = cal.camera
+            ls = ls.replace(camera_A=camera.A)
+            last = (d, ls)
+            log(f"[{config.name}] calibrated: residuals rms {cal.rms_px:.3f} px, max {cal.max_px:.3f} px")
+        else:
+            camera = make_camera(np.asarray(ls.camera_A), config.vision.crop_size, config.vision.crop_size)
+        params = env.make_params(filament.PLA(extrusion_speed=env.ve), camera=camera)
+        progress["where"] = "heating"
+        rig.extruder.heat(config.temp_c, wait=True)
+        wait = getattr(rig, "wait", time.sleep)
+        while int(ls.episode) < config.episodes:
+            e = int(ls.episode) + 1
+            t0 = time.time()
+            d, ls, rec = _episode(rig, env, config, params, limits, learn, d, ls, e, wait, prompt, progress, out)
+            rec["wall_s"] = time.time() - t0
+            history.append(rec)
+            last = (d, ls)
+            saved_step = _save(config, d, ls, history, env)
+            log(
+                f"[{config.name}] episode {e:3d}: mean reward {rec['reward_mean']:.4f}, "
+                f"updates {rec['n_updates']}, clipped {int(np.sum(rec['clipped']))}, "
+                f"critic loss {rec['critic_loss']:.3g}, {rec['wall_s']:.1f} s"
+            )
+        rig.extruder.stop()
+    except BaseException as exc:  # noqa: BLE001 - every failure stops the rig
+        problems = _stop(rig)
+        d_last, ls_last = last
+        step = saved_step
+        if step is None or step != int(ls_last.episode):
+            try:
+                step = _save(config, d_last, ls_last, history[: int(ls_last.episode)], env)
+            except BaseException as e2:  # noqa: BLE001
+                problems.append(f"checkpoint could not be saved: {e2!r}")
+                step = saved_step
+        kind = "interrupted by the operator (Ctrl-C)" if isinstance(exc, KeyboardInterrupt) else (
+            f"{type(exc).__name__}: {exc}")
+        msg = (
+            f"[{config.name}] stopped during {progress['where']}: {kind}. Extruder and arm stopped"
+            + (f" ({'; '.join(problems)})" if problems else "")
+            + (f"; last completed episode checkpointed as step {step} in {ckpt} (resume with --resume)"
+               if step is not None else "; no checkpoint written")
+        )
+        raise LoopFailure(msg, exc, step) from exc
+
+    _write_outputs(out, config, env, params, history, log)
+    return LoopResult(ddpg=d, state=ls, history=history, camera=camera, calibration=cal, params=params,
+                      out_dir=out, checkpoint_dir=ckpt)
+
+
+def _episode(rig, env, config, params, limits, learn, d, ls, e, wait, prompt, progress, out):
+    """One episode (Algorithm 1's inner loop on the rig). Returns (ddpg, loop state, record).
+    Keeps progress["where"] up to date for failure messages."""
+    L = env.n_steps
+    hyper = config.hyper
+    key, _k_reset, k_steps, _k_eval = jax.random.split(ls.key, 4)  # as in train.make_train
+    step_keys = jax.random.split(k_steps, L)
+    ou = noise.init((env.act_dim,))
+    buffer = ls.buffer
+    ff_all = np.asarray(params.feedforward)
+    final_weight = jnp.asarray(getattr(params, "final_weight", 1.0), jnp.float32)
+    start = np.asarray(params.points[0], np.float64)
+
+    def observe(t):
+        tip = rig.arm.position()
+        vr = _vision(rig.camera.read(), params.camera, tip, config.vision)
+        if not vr.ok and not (vr.status == VisionStatus.NO_FILAMENT and t == 0):
+            what = "no filament in view (extruder jammed or strand lost)" if vr.status == VisionStatus.NO_FILAMENT \
+                else f"{vr.status.name.lower().replace('_', ' ')}: {vr.message}"
+            raise CameraError(f"camera frame unusable at episode {e}, step {t}: {what}")
+        return vr
+
+    progress["where"] = f"episode {e}, bed clearing and move to the start point"
+    _prepare_bed(rig, config, e, prompt)
+    rig.arm.move_to(float(start[0]), float(start[1]), config.travel_speed_m_s)
+    vr = observe(0)
+    obs = _obs(params, vr.state, 0)
+    rig.extruder.extrude(env.ve)
+    rec = {k: [] for k in ("rewards", "corr", "actions", "commands", "feedforward", "corrections", "clipped",
+                           "n_updates", "critic_loss", "actor_loss", "q_mean")}
+    for t in range(L):
+        where = f"episode {e}, step {t + 1}"
+        progress["where"] = where
+        k_noise, k_learn = jax.random.split(step_keys[t])
+        ff = params.feedforward[t]
+        action, c, ou = _explore(d, ou, k_noise, obs, ff, hyper)
+        a_host = np.asarray(action)
+        if not np.all(np.isfinite(a_host)):
+            raise UnsafeCommand(
+                f"policy action {a_host.tolist()} at {where} is not finite (the policy diverged); "
+                "nothing sent"
+            )
+        nozzle = jnp.asarray(rig.arm.position(), jnp.float32)
+        cmd, flags = _clip(env, limits, params, nozzle, jnp.int32(t), action)
+        cmd = np.asarray(cmd)
+        rig.arm.move_to(float(cmd[0]), float(cmd[1]), float(cmd[2]))
+        if t == L - 1:  # end of print, as the env: stop feeding, let the strand set
+            rig.extruder.extrude(0.0)
+            wait(env.settle_s)
+        vr = observe(t + 1)
+        corr = _reward(vr.edges, params.ref_image[t + 1])  # Eq. 12
+        # the env's training reward: Eq. 12, weighted at the last (settled) step when the
+        # env weights it (EnvParams.final_weight)
+        r = corr * final_weight if t == L - 1 else corr
+        next_obs = _obs(params, vr.state, t + 1)
+        tr = Transition(obs=obs, action=c, reward=jnp.asarray(r, jnp.float32), next_obs=next_obs,
+                        done=jnp.float32(t == L - 1))
+        buffer = _add(buffer, tr)
+        if config.learn:
+            d, m = learn(d, buffer, k_learn, hyper)
+            m = jax.device_get(m)
+        else:
+            m = {"n_updates": 0, "critic_loss": 0.0, "actor_loss": 0.0, "q_mean": 0.0}
+        obs = next_obs
+        rec["rewards"].append(float(r))
+        rec["corr"].append(float(corr))
+        rec["actions"].append(a_host.tolist())
+        rec["commands"].append(cmd.tolist())
+        rec["feedforward"].append(ff_all[t].tolist())
+        rec["corrections"].append(np.asarray(c).tolist())
+        rec["clipped"].append(np.asarray(flags).astype(int).tolist())
+        for k in ("n_updates", "critic_loss", "actor_loss", "q_mean"):
+            rec[k].append(float(m[k]) if k != "n_updates" else int(m[k]))
+    crop = np.asarray(vr.crop)
+    w = np.asarray(rec["n_updates"], np.float64)
+    summary = {
+        "episode": e,
+        "reward_mean": float(np.mean(np.asarray(rec["rewards"], np.float32))),
+        "reward_sum": float(np.sum(np.asarray(rec["rewards"], np.float32))),
+        "corr_mean": float(np.mean(np.asarray(rec["corr"], np.float32))),
+        "corr_final": rec["corr"][-1],
+        **{k: float(np.sum(np.asarray(rec[k]) * w) / max(w.sum(), 1.0)) for k in ("critic_loss", "actor_loss", "q_mean")},
+        "n_updates": int(w.sum()),
+        **{k: rec[k] for k in ("rewards", "corr", "actions", "commands", "feedforward", "corrections", "clipped")},
+    }
+    frames = out / "frames"
+    frames.mkdir(exist_ok=True)
+    np.save(frames / f"episode_{e:04d}.npy", crop)
+    ls = ls.replace(buffer=buffer, noise=ou, key=key, episode=ls.episode + 1)
+    return d, ls, summary
+
+
+# --------------------------------------------------------------------------- outputs
+
+
+def _write_outputs(out: Path, config: LoopConfig, env: PrintEnv, params, history: list[dict], log):
+    rewards = [h["reward_mean"] for h in history]
+    summary = {
+        "config": _config_record(config, env),
+        "device": str(jax.devices()[0]),
+        "episode_reward_mean": rewards,
+        "gain_last_vs_first": (rewards[-1] / rewards[0] - 1.0) if rewards and rewards[0] > 0 else None,
+        "clipped_fraction": float(np.mean([np.mean(h["clipped"]) for h in history])) if history else 0.0,
+        "episodes": history,
+    }
+    (out / "metrics.json").write_text(json.dumps(summary, indent=1))
+    if config.figures and history:
+        _figures(out, env, params, history)
+    log(f"[{config.name}] wrote {out}/metrics.json" + (" and figures" if config.figures else ""))
+
+
+def _figures(out: Path, env: PrintEnv, params, history: list[dict]):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    ep = np.arange(1, len(history) + 1)
+    fig, ax = plt.subplots(figsize=(5, 3.5))
+    ax.plot(ep, [h["reward_mean"] for h in history], "o-")
+    ax.set_xlabel("episode")
+    ax.set_ylabel("average episode reward (Eq. 12)")
+    ax.set_title("hardware loop")
+    fig.tight_layout()
+    fig.savefig(out / "reward_curve.png", dpi=120)
+    plt.close(fig)
+
+    rows = [e for e in (1, 2, 5, 10, len(history)) if e <= len(history)]
+    rows = sorted(set(rows))
+    fig, axes = plt.subplots(len(rows), 2, figsize=(6, 2.6 * len(rows)), squeeze=False)
+    p0 = np.asarray(params.points[0])
+    href = np.asarray(params.ref_image[-1])
+    for i, e in enumerate(rows):
+        a, b = axes[i]
+        f = out / "frames" / f"episode_{e:04d}.npy"
+        if f.exists():
+            a.imshow(np.load(f))
+        a.imshow(np.ma.masked_less(href, 0.2), cmap="Greens", alpha=0.4)
+        a.set_title(f"episode {e}: final frame + reference", fontsize=9)
+        a.axis("off")
+        h = history[e - 1]
+        ff = np.asarray(h["feedforward"])
+        cmd = np.asarray(h["commands"])
+        b.plot(*(np.vstack([p0, ff[:, :2]]) * 1e3).T, "g.-", label="feedforward")
+        b.plot(*(np.vstack([p0, cmd[:, :2]]) * 1e3).T, "r.-", label="commanded")
+        b.set_aspect("equal")
+        b.set_title(f"episode {e}: moves (mm)", fontsize=9)
+        if i == 0:
+            b.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(out / "episodes.png", dpi=120)
+    plt.close(fig)
