@@ -21,6 +21,7 @@ Units: SI (metres, seconds, kilograms), temperatures in deg C.
 
 from __future__ import annotations
 
+import dataclasses
 import math
 
 import jax.numpy as jnp
@@ -31,28 +32,45 @@ from fp_jax import filament
 from fp_jax.filament import PLA, SimConfig
 
 
-def _sigmoid(x):
-    return 0.5 * (1.0 + np.tanh(0.5 * x))
+@dataclasses.dataclass(frozen=True)
+class _Constants:
+    """Float parameters of one PLA / SimConfig, read once (SI units, deg C)."""
 
+    rho: float
+    dm_rate: float  # kg/s extruded: rho * pi r_nozzle^2 * ve
+    t_extrude: float
+    t_air: float
+    gravity: float
+    tau_per_radius: float  # s/m: cooling time = rho c r / (2 h)
+    t_g: float
+    half_inv_width: float  # 1 / (2 glass_width): logistic(x) = (1 + tanh(x / 2)) / 2
+    e_rubber: float
+    e_span: float  # E_glass - E_rubber
+    eta_ex: float
+    wlf_c1: float
+    wlf_c2: float
+    log10_ex: float  # WLF shift of t_extrude: eta(T) = eta_ex 10^(-c1 dT / (c2 + dT) + log10_ex)
+    tau_num: float
+    armature_factor: float
 
-def modulus(pla: PLA, temp_c: np.ndarray) -> np.ndarray:
-    """E(T) in Pa (numpy port of PLA.modulus)."""
-    s = _sigmoid((float(pla.glass_transition) - temp_c) / float(pla.glass_width))
-    return float(pla.modulus_rubber) + (float(pla.modulus_glass) - float(pla.modulus_rubber)) * s
-
-
-def viscosity(pla: PLA, temp_c: np.ndarray) -> np.ndarray:
-    """eta(T) in Pa s (numpy port of PLA.viscosity, WLF)."""
-    tg, c1, c2 = float(pla.glass_transition), float(pla.wlf_c1), float(pla.wlf_c2)
-    dt = np.maximum(temp_c - tg, 0.0)
-    dt_ex = float(pla.t_extrude) - tg
-    log10 = -c1 * dt / (c2 + dt) + c1 * dt_ex / (c2 + dt_ex)
-    return float(pla.viscosity_extrude) * 10.0**log10
-
-
-def cooling_time(pla: PLA, radius: np.ndarray) -> np.ndarray:
-    """Newton cooling time constant rho c r / (2 h) in seconds."""
-    return float(pla.density) * float(pla.heat_capacity) * radius / (2.0 * float(pla.h_conv))
+    @staticmethod
+    def of(cfg: SimConfig, pla: PLA) -> "_Constants":
+        f = {name: float(getattr(pla, name)) for name in (
+            "density", "heat_capacity", "glass_transition", "glass_width", "modulus_glass", "modulus_rubber",
+            "viscosity_extrude", "wlf_c1", "wlf_c2", "t_extrude", "t_air", "h_conv", "nozzle_radius", "gravity",
+            "extrusion_speed")}
+        dt_ex = f["t_extrude"] - f["glass_transition"]
+        return _Constants(
+            rho=f["density"],
+            dm_rate=f["density"] * math.pi * f["nozzle_radius"] ** 2 * f["extrusion_speed"],
+            t_extrude=f["t_extrude"], t_air=f["t_air"], gravity=f["gravity"],
+            tau_per_radius=f["density"] * f["heat_capacity"] / (2.0 * f["h_conv"]),
+            t_g=f["glass_transition"], half_inv_width=0.5 / f["glass_width"],
+            e_rubber=f["modulus_rubber"], e_span=f["modulus_glass"] - f["modulus_rubber"],
+            eta_ex=f["viscosity_extrude"], wlf_c1=f["wlf_c1"], wlf_c2=f["wlf_c2"],
+            log10_ex=f["wlf_c1"] * dt_ex / (f["wlf_c2"] + dt_ex),
+            tau_num=float(cfg.tau_num), armature_factor=float(cfg.armature_factor),
+        )
 
 
 def _safe_norm(v):
@@ -89,7 +107,9 @@ class CFilament:
         self.pla = pla
         self.model = filament.mj_model(cfg, pla)
         self.data = mujoco.MjData(self.model)
-        self._eq_data0 = self.model.eq_data.copy()
+        self._c = _Constants.of(cfg, pla)
+        self._q = self.data.qpos.reshape(-1, 3)  # views into mjData / mjModel
+        self._arm_hinge = self.model.dof_armature[2::3]
         self._armature0 = self.model.dof_armature.copy()
         self.substeps_done = 0
         self.reset(start_xz)
@@ -101,7 +121,17 @@ class CFilament:
         if start.shape != (2,) or not np.all(np.isfinite(start)):
             raise ValueError(f"start_xz must be 2 finite numbers (x, z) in metres, got {start_xz!r}")
         n, pla = self.cfg.n_segments, self.pla
-        mujoco.mj_resetData(self.model, self.data)
+        m = self.model
+        mujoco.mj_resetData(m, self.data)
+        # joint fields are written for active joints only: clear the last print's
+        m.tendon_stiffness[:] = 0.0
+        m.tendon_damping[:] = 0.0
+        m.tendon_lengthspring[:] = 0.0
+        m.dof_armature[:] = self._armature0
+        self._arm_hinge[:] = 0.0
+        m.eq_data[0, 3:6] = (start[0], 0.0, start[1])
+        m.eq_data[n:, 3:6] = (start[0], 0.0, start[1])
+        self.data.xfrc_applied[:] = 0.0
         q = np.zeros((n, 3))
         q[:, 0] = np.arange(n) * 0.01
         q[:, 1] = filament.PARK_Z
@@ -130,7 +160,7 @@ class CFilament:
     @property
     def qpos(self) -> np.ndarray:
         """(N, 3) segment poses: centre x, z (m) and angle (rad, from +x towards +z)."""
-        return self.data.qpos.reshape(-1, 3)
+        return self._q
 
     def segment_ends(self):
         """(N, 2) start points and (N, 2) end points of every segment (world, m)."""
@@ -178,104 +208,112 @@ class CFilament:
     # --- physics --------------------------------------------------------------------------
     def substep(self, p_new, dt: float, extruding: bool, hold: bool) -> None:
         """One physics substep of dt seconds (see filament._substep): nozzle to p_new (m),
-        emit, cool, material law, constraints, weight, `mj_step`."""
-        cfg, pla, m, d = self.cfg, self.pla, self.model, self.data
-        n, l = cfg.n_segments, cfg.segment_length
-        rho = float(pla.density)
-        p_new = np.asarray(p_new, np.float64)
+        emit, cool, material law, constraints, weight, `mj_step`.
+
+        Active segments are always a prefix [0, n_active) (they are emitted in order), so the
+        per-joint work runs on that prefix; model fields of inactive joints stay 0 (set in
+        `reset`), and fields that change only on emission (masses, weights, hold point,
+        constraint flags) are written only then."""
+        c, m, d, q = self._c, self.model, self.data, self._q
+        n, l = self.cfg.n_segments, self.cfg.segment_length
+        px, pz = float(p_new[0]), float(p_new[1])
 
         # --- extrusion
-        travel = _safe_norm(p_new - self.nozzle)
-        dm = rho * math.pi * float(pla.nozzle_radius) ** 2 * float(pla.extrusion_speed) * dt if extruding else 0.0
+        travel = math.sqrt((px - self.nozzle[0]) ** 2 + (pz - self.nozzle[1]) ** 2 + 1e-30)
+        dm = c.dm_rate * dt if extruding else 0.0
         path = self.path_since_emit + (travel if extruding else 0.0)
         pending = self.mass_pending + dm
         due = extruding and path >= l
-        emit = due and self.n_active < n
-        k = min(self.n_active, n - 1)
-        q = self.qpos  # a view: writes go to mjData
-        if self.n_active > 0:
-            j = self.n_active - 1
-            p0 = q[j, :2] + np.array([math.cos(q[j, 2]), math.sin(q[j, 2])]) * (l / 2)
+        na0 = self.n_active
+        emit = due and na0 < n
+        if na0 > 0:
+            j = na0 - 1
+            prev = float(q[j, 2])
+            p0x = float(q[j, 0]) + math.cos(prev) * (l / 2)
+            p0z = float(q[j, 1]) + math.sin(prev) * (l / 2)
         else:
-            p0 = self.start.copy()
-        chord = p_new - p0
-        dist = _safe_norm(chord)
-        u = chord / max(dist, 1e-9) if dist > 1e-9 else np.array([0.0, 1.0])
-        ang = math.atan2(u[1], u[0])
-        prev = q[self.n_active - 1, 2] if self.n_active > 0 else ang
-        ang = prev + _wrap(ang - prev)
-        new = np.zeros(n, bool)
+            p0x, p0z = float(self.start[0]), float(self.start[1])
+        cx, cz = px - p0x, pz - p0z
+        dist = math.sqrt(cx * cx + cz * cz + 1e-30)
+        ux, uz = (cx / max(dist, 1e-9), cz / max(dist, 1e-9)) if dist > 1e-9 else (0.0, 1.0)
         if emit:
-            new[k] = True
-            centre = p0 + u * (l / 2)
-            q[k] = (centre[0], centre[1], ang)
+            k = na0
+            ang = math.atan2(uz, ux)
+            if na0 > 0:
+                ang = prev + _wrap(ang - prev)
+            q[k] = (p0x + ux * (l / 2), p0z + uz * (l / 2), ang)
             d.qvel[3 * k : 3 * k + 3] = 0.0
             self.mass[k] = pending
-            self.radius[k] = math.sqrt(max(pending, 1e-15) / (rho * math.pi * l))
-            self.temperature[k] = float(pla.t_extrude)
+            self.radius[k] = math.sqrt(max(pending, 1e-15) / (c.rho * math.pi * l))
+            self.temperature[k] = c.t_extrude
             self.birth_time[k] = self.time
             self.active[k] = True
-            self.n_active += 1
+            self.n_active = na = na0 + 1
+            self.hold_point = np.array([p0x + ux * l, p0z + uz * l])
+            m.eq_data[n:, 3] = self.hold_point[0]
+            m.eq_data[n:, 5] = self.hold_point[1]
+            d.eq_active[k] = 1  # k = 0: bed pin; k >= 1: connect of k-1 and k
+            d.xfrc_applied[k + 1, 2] = -pending * c.gravity
+            pending = 0.0
+        else:
+            na = na0
         if due:
             path -= l
             if not emit:
                 self.overflow += 1
-        if emit:
-            pending = 0.0
-        hold_pt = p0 + u * l
 
-        # --- cooling (exact Newton step)
-        tau = cooling_time(pla, self.radius)
-        cool = self.active & ~new
-        t_air = float(pla.t_air)
-        self.temperature = np.where(cool, t_air + (self.temperature - t_air) * np.exp(-dt / tau), self.temperature)
-
-        # --- material law per bend tendon (Maxwell element with setting on stiffening)
-        a = q[:, 2]
-        theta = np.concatenate([a[:1], a[1:] - a[:-1]])
-        jact = self.active
-        r4 = self.radius**4
-        r4_j = np.concatenate([r4[:1], 0.5 * (r4[1:] + r4[:-1])])
-        inertia = math.pi * r4_j / 4.0
-        t_j = np.concatenate([self.temperature[:1], 0.5 * (self.temperature[1:] + self.temperature[:-1])])
-        clamp = np.where(np.arange(n) == 0, 2.0, 1.0)
-        k_new = clamp * modulus(pla, t_j) * inertia / l
-        b_visc = clamp * 3.0 * viscosity(pla, t_j) * inertia / l
-        fresh = new | ~self.active
-        rest = np.where(new, theta, self.rest_angle)
-        k_old = np.where(fresh, k_new, self.stiffness)
-        e = (theta - rest) * np.minimum(1.0, k_old / k_new) * np.exp(-dt * k_new / b_visc)
-        rest = np.where(jact, theta - e, 0.0)
-        k_new = np.where(jact, k_new, 0.0)
-
-        # --- constraints, model parameters of this substep, weight
-        hold_on = hold and self.n_active > 0
-        idx = np.arange(n)
-        eq_active = np.concatenate([[self.n_active > 0], idx[1:] < self.n_active, hold_on & (idx == self.n_active - 1)])
-        hold_world = hold_pt if emit else self.hold_point
-        m.eq_data[:] = self._eq_data0
-        m.eq_data[0, 3:6] = (self.start[0], 0.0, self.start[1])
-        m.eq_data[n:, 3:6] = (hold_world[0], 0.0, hold_world[1])
-        k_dof = k_new + np.concatenate([k_new[1:], [0.0]])
-        m.dof_armature[:] = self._armature0
-        m.dof_armature[2::3] = cfg.armature_factor * dt**2 * k_dof
-        m.tendon_stiffness[:] = k_new
-        m.tendon_damping[:] = k_new * cfg.tau_num
-        m.tendon_lengthspring[:, 0] = rest
-        m.tendon_lengthspring[:, 1] = rest
+        if na > 0:
+            # --- cooling (exact Newton step) of segments emitted before this substep
+            if na0 > 0:
+                T = self.temperature[:na0]
+                T[:] = c.t_air + (T - c.t_air) * np.exp(-dt / (c.tau_per_radius * self.radius[:na0]))
+            # --- material law per bend tendon (Maxwell element with setting on stiffening)
+            a = q[:na, 2]
+            theta = np.empty(na)
+            theta[0] = a[0]
+            np.subtract(a[1:], a[:-1], out=theta[1:])
+            r4 = self.radius[:na] ** 4
+            t = self.temperature[:na]
+            r4_j, t_j = r4.copy(), t.copy()
+            r4_j[1:] = 0.5 * (r4[1:] + r4[:-1])
+            t_j[1:] = 0.5 * (t[1:] + t[:-1])
+            e_mod = c.e_rubber + c.e_span * (0.5 + 0.5 * np.tanh((c.t_g - t_j) * c.half_inv_width))
+            dtg = np.maximum(t_j - c.t_g, 0.0)
+            eta = c.eta_ex * 10.0 ** (-c.wlf_c1 * dtg / (c.wlf_c2 + dtg) + c.log10_ex)
+            k_new = e_mod * (math.pi / 4.0 / l) * r4_j
+            k_new[0] *= 2.0  # the base joint represents half a segment
+            rest = self.rest_angle[:na]
+            k_old = self.stiffness[:na]
+            if emit:
+                rest[na - 1] = theta[na - 1]  # no stress at birth
+                k_old[na - 1] = k_new[na - 1]
+            e = (theta - rest) * np.minimum(1.0, k_old / k_new) * np.exp(-dt * e_mod / (3.0 * eta))
+            rest[:] = theta - e
+            k_old[:] = k_new  # self.stiffness[:na] = k_new
+            # --- model parameters of this substep
+            m.tendon_stiffness[:na] = k_new
+            m.tendon_damping[:na] = k_new * c.tau_num
+            m.tendon_lengthspring[:na, 0] = rest
+            m.tendon_lengthspring[:na, 1] = rest
+            arm = c.armature_factor * dt * dt * k_new
+            arm[:-1] += c.armature_factor * dt * dt * k_new[1:]
+            self._arm_hinge[:na] = arm
+        hold_on = hold and na > 0
+        if hold_on != self.holding or emit:
+            d.eq_active[n:] = 0
+            if hold_on:
+                d.eq_active[n + na - 1] = 1
         m.opt.timestep = dt
-        d.eq_active[:] = eq_active
-        d.xfrc_applied[:] = 0.0
-        d.xfrc_applied[1:, 2] = -np.where(self.active, self.mass * float(pla.gravity), 0.0)
         mujoco.mj_step(m, d)
         self.substeps_done += 1
 
-        self.rest_angle, self.stiffness, self.hold_point = rest, k_new, np.array(hold_world, np.float64)
-        s2, e2 = self.segment_ends()
-        if self.n_active > 1:
-            gaps = np.sqrt(np.sum((s2[1:] - e2[:-1]) ** 2, -1) + 1e-30)
-            self.max_gap = max(self.max_gap, float(np.max(gaps[: self.n_active - 1])))
-        self.nozzle = p_new.copy()
+        if na > 1:
+            a = q[:na, 2]
+            hx, hz = np.cos(a) * (l / 2), np.sin(a) * (l / 2)
+            gx = (q[1:na, 0] - hx[1:]) - (q[: na - 1, 0] + hx[:-1])
+            gz = (q[1:na, 1] - hz[1:]) - (q[: na - 1, 1] + hz[:-1])
+            self.max_gap = max(self.max_gap, math.sqrt(float(np.max(gx * gx + gz * gz)) + 1e-30))
+        self.nozzle = np.array([px, pz])
         self.path_since_emit = path
         self.mass_pending = pending
         self.extruded_mass += dm
@@ -285,16 +323,18 @@ class CFilament:
     def step(self, command) -> None:
         """One control step, as `filament.step`: straight to command[:2] (m) at command[2] (m/s)
         (floored at 1e-6), extruding, split into `cfg.substeps` equal substeps."""
-        c = np.asarray(command, np.float64).reshape(-1)
-        if c.shape != (3,) or not np.all(np.isfinite(c)):
+        cm = np.asarray(command, np.float64).reshape(-1)
+        if cm.shape != (3,) or not np.all(np.isfinite(cm)):
             raise ValueError(f"command must be 3 finite numbers (x m, z m, v m/s), got {command!r}")
-        target, v = c[:2], max(c[2], 1e-6)
+        target, v = cm[:2], max(cm[2], 1e-6)
         p0 = self.nozzle.copy()
         ks = self.cfg.substeps
         dt = _safe_norm(target - p0) / v / ks
         self.dt_exceeded |= dt > self.cfg.dt_max * 1.0001
+        dx, dz = float(target[0] - p0[0]), float(target[1] - p0[1])
         for i in range(1, ks + 1):
-            self.substep(p0 + (i / ks) * (target - p0), dt, True, True)
+            f = i / ks
+            self.substep((p0[0] + f * dx, p0[1] + f * dz), dt, True, True)
 
     def settle(self, duration: float, substeps: int | None = None) -> None:
         """Extrusion stops, the nozzle lets go, the strand cools for `duration` s
