@@ -58,10 +58,14 @@ def _clip(env: PrintEnv, state, action):
 
 @functools.partial(jax.jit, static_argnums=0)
 def _observe(env: PrintEnv, state, strand, t):
-    """PrintEnv's observation and reward of `strand` (a C strand copied into a FilamentState)."""
-    obs, r, nodes, s = env._observe(state.params, strand, t)
+    """The post-physics part of `PrintEnv.step` for a C strand copied into a FilamentState:
+    PrintEnv's observation and Eq. 12 value, and its training reward (the last, settled step
+    weighted by `params.final_weight` where the env has one). Returns (state, nodes, corr)."""
+    obs, corr, nodes, s = env._observe(state.params, strand, t)
     done = t == env.n_steps
-    return state.replace(strand=strand, t=t, obs=obs, reward=r, done=done), nodes
+    weight = getattr(state.params, "final_weight", None)
+    reward = corr if weight is None else jnp.where(done, weight * corr, corr)
+    return state.replace(strand=strand, t=t, obs=obs, reward=reward, done=done), nodes, corr
 
 
 class PrintGymEnv(gymnasium.Env):
@@ -134,6 +138,7 @@ class PrintGymEnv(gymnasium.Env):
         s = self._state
         strand = s.strand
         return {
+            "corr": 0.0,
             "t": int(s.t),
             "clipped": np.zeros(3, bool) if clipped is None else np.asarray(clipped, bool),
             "action": np.zeros(3, np.float32) if applied is None else np.asarray(applied, np.float32),
@@ -160,8 +165,9 @@ class PrintGymEnv(gymnasium.Env):
         a = jnp.asarray(self.full_action(action))
         if self.backend == "mjx":
             self._state = _mjx_step(self.env, self._state, a)
-            applied, clipped = self._state.info["action"], self._state.info["clipped"]
-            nodes = self._state.info["nodes"]
+            info = self._state.info
+            applied, clipped, nodes = info["action"], info["clipped"], info["nodes"]
+            corr = info.get("corr", self._state.reward)
         else:
             applied, clipped = _clip(self.env, self._state, a)
             t = int(self._state.t)
@@ -169,7 +175,9 @@ class PrintGymEnv(gymnasium.Env):
             if t == self.env.n_steps - 1:
                 self._c.settle(self.env.settle_s)
             strand = self._c.to_filament_state(self._state.strand)
-            self._state, nodes = _observe(self.env, self._state, strand, jnp.int32(t + 1))
+            self._state, nodes, corr = _observe(self.env, self._state, strand, jnp.int32(t + 1))
         obs = np.asarray(self._state.obs, np.float32)
         terminated = bool(self._state.done)
-        return obs, float(self._state.reward), terminated, False, self._info(nodes, clipped, applied)
+        info = self._info(nodes, clipped, applied)
+        info["corr"] = float(corr)
+        return obs, float(self._state.reward), terminated, False, info

@@ -45,9 +45,11 @@ def test_spaces_and_episode(episodes, params):
     np.testing.assert_array_equal(g.action_space.low, [-1, -1, -1])
     assert [term for _, _, term, _, _ in steps] == [False, False, True]
     assert not any(trunc for _, _, _, trunc, _ in steps)
-    for obs, r, _, _, info in steps:
+    weight = float(getattr(params, "final_weight", 1.0))  # PrintEnv's weight of the settled step
+    for i, (obs, r, _, _, info) in enumerate(steps):
         assert g.observation_space.contains(obs)
-        assert 0.2 < r <= 1.0
+        assert 0.2 < info["corr"] <= 1.0
+        np.testing.assert_allclose(r, info["corr"] * (weight if i == TASK.n_steps - 1 else 1.0), rtol=1e-6)
         assert not info["clipped"].any() and info["overflow"] == 0 and not info["dt_exceeded"]
     # the strand grew and the reference half of the observation is that of PrintEnv
     assert [info["n_active"] for *_, info in steps] == [2, 4, 6]
@@ -59,13 +61,14 @@ def test_spaces_and_episode(episodes, params):
 
 def test_backends_agree(episodes):
     """C MuJoCo vs MJX physics under the same rasteriser/reward. Measured (2-core CPU):
-    obs within 0.01 px, rewards within 5e-5, nodes within 2.3 um (0.01 px)."""
+    obs within 0.01 px, Eq. 12 values within 5e-5, nodes within 2.3 um (0.01 px)."""
     _, o_c, s_c = episodes["c"]
     _, o_m, s_m = episodes["mjx"]
     np.testing.assert_array_equal(o_c, o_m)
     for (oc, rc, *_, ic), (om, rm, *_, im) in zip(s_c, s_m):
         assert np.max(np.abs(oc - om)) * 200 < 0.1  # pixels
-        assert abs(rc - rm) < 1e-3
+        assert abs(ic["corr"] - im["corr"]) < 1e-3
+        assert abs(rc - rm) < 1e-3 * max(1.0, abs(rm))
         assert np.max(np.abs(ic["nodes"] - im["nodes"])) < 1e-4  # metres (see test_mujoco_c)
         assert ic["n_active"] == im["n_active"]
         np.testing.assert_allclose(ic["action"], im["action"], atol=1e-7)
