@@ -183,7 +183,6 @@ class Sweep:
 
     train_fn: Callable
     devices: Any = None
-    chunk: int | None = None
 
     def __post_init__(self):
         devs = _devices(self.devices)
@@ -198,20 +197,9 @@ class Sweep:
         mesh = Mesh(np.asarray(devs), (AXIS,))
         object.__setattr__(self, "mesh", mesh)
 
-        chunk = self.chunk
-        if chunk is not None and not (isinstance(chunk, int) and chunk >= 1):
-            raise ValueError(f"chunk must be a positive int or None, got {chunk!r}")
-        vmapped = jax.vmap(self.train_fn, in_axes=(0, 0, None))
-
         def metrics_only(keys, hypers, env_params):
-            # keys/hypers: this device's slice of the sweep axis
-            if chunk is None:
-                return vmapped(keys, hypers, env_params)[1]
-            n_local = keys.shape[0]
-            split = lambda x: x.reshape((n_local // chunk, chunk) + x.shape[1:])  # noqa: E731
-            m = jax.lax.map(lambda kh: vmapped(kh[0], kh[1], env_params)[1],
-                            jax.tree_util.tree_map(split, (keys, hypers)))
-            return jax.tree_util.tree_map(lambda x: x.reshape((n_local,) + x.shape[2:]), m)
+            _, m = jax.vmap(self.train_fn, in_axes=(0, 0, None))(keys, hypers, env_params)
+            return m
 
         sharded = jax.shard_map(metrics_only, mesh=mesh, in_specs=(P(AXIS), P(AXIS), P()), out_specs=P(AXIS),
                                 check_vma=False)  # train code is not vma-annotated; no collectives inside
@@ -222,9 +210,8 @@ class Sweep:
         return len(self.devices)
 
     def padded_length(self, n: int) -> int:
-        """Smallest multiple of (device count x chunk) >= n."""
-        m = self.n_devices * (self.chunk or 1)
-        return -(-n // m) * m
+        """Smallest multiple of the device count >= n."""
+        return -(-n // self.n_devices) * self.n_devices
 
     def place(self, keys, hypers: Hyper, env_params):
         """Pads the sweep axis and places it on the mesh: returns ((keys, hypers, env_params) as
