@@ -1,0 +1,131 @@
+"""Software latency of the hardware loop, frame -> action, on the CPU: the camera path
+(`vision.extract_state` on a 260x260 RGB frame: crop, grey, blur, Canny, masks, state vector)
+plus the jitted policy (observation s_bar = (s, s_r,t) / H and `ddpg.policy_action`).
+
+Frames come from the synthetic camera (`fp_jax.render.SyntheticCamera`) looking at the strand of
+a feedforward semicircle print simulated in C MuJoCo (`fp_jax.mujoco_c`), one frame after each
+move, with sensor noise; they are rendered before timing (the camera delivers them) and cycled.
+The policy is a freshly initialised 64-64 actor (its latency does not depend on the weights).
+Reports median / p99 / max in milliseconds of each part and of the total, per frame, for a
+policy call that takes only the arrays it needs and for one that takes the whole EnvParams
+pytree (as `hardware.loop._obs` does), whose flattening costs time on every call.
+
+    MUJOCO_GL=egl python -m benchmarks.latency_bench [--frames 300] [--noise 2.0] [--out runs/bench/latency.json]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import time
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from benchmarks.filament_bench import machine  # noqa: E402
+
+
+def _stats(ms: np.ndarray) -> dict:
+    return {"median_ms": float(np.median(ms)), "p99_ms": float(np.percentile(ms, 99)),
+            "mean_ms": float(np.mean(ms)), "max_ms": float(np.max(ms))}
+
+
+def frames_of_print(env, params, noise: float, seed: int = 0):
+    """(frames, tips, steps): one noisy synthetic frame after each feedforward move."""
+    from fp_jax.mujoco_c import CFilament
+    from fp_jax.render import RenderConfig, SyntheticCamera
+
+    cam = SyntheticCamera(RenderConfig(noise_std=noise))
+    sim = CFilament(env.sim_config, params.pla, np.asarray(params.points[0], np.float64))
+    rng = np.random.default_rng(seed)
+    frames, tips, steps = [], [], []
+    for t, a in enumerate(np.asarray(params.feedforward, np.float64)):
+        sim.step(a)
+        frames.append(cam.render(sim.centre_line(), sim.radius, sim.active, sim.nozzle, rng=rng))
+        tips.append(sim.nozzle.copy())
+        steps.append(t + 1)
+    camera = cam.camera()
+    cam.close()
+    return frames, tips, steps, camera
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--frames", type=int, default=300, help="timed frames (after --warmup)")
+    ap.add_argument("--warmup", type=int, default=10)
+    ap.add_argument("--noise", type=float, default=2.0, help="sensor noise std, grey levels")
+    ap.add_argument("--out", default="runs/bench/latency.json")
+    args = ap.parse_args(argv)
+    if args.frames < 1:
+        ap.error("--frames must be >= 1")
+
+    import jax
+    import jax.numpy as jnp
+
+    from fp_jax import ddpg
+    from fp_jax.env import semicircle_env
+    from fp_jax.vision import extract_state
+
+    info = machine()
+    print("machine:", info, flush=True)
+    env = semicircle_env()
+    params = env.make_params()
+    frames, tips, steps, camera = frames_of_print(env, params, args.noise)
+    policy = ddpg.init(jax.random.PRNGKey(0), env.obs_dim, env.act_dim, action_scale=env.action_scale)
+
+    H = camera.height
+
+    @jax.jit
+    def act(policy, ref_state, feedforward, s, t):
+        """s (H,) px -> action (3,): obs = (s, s_r,t) / H, a = a_r,t + scale * mu(obs)."""
+        obs = jnp.concatenate([s, ref_state[t]]) / H
+        return ddpg.policy_action(policy, obs, feedforward[jnp.minimum(t, env.n_steps - 1)])
+
+    @jax.jit
+    def act_params(policy, params, s, t):
+        """The same, taking the whole EnvParams pytree (MJX model, images) as the hardware loop's
+        `_obs` does: shows the per-call cost of flattening a large argument pytree."""
+        return act(policy, params.ref_state, params.feedforward, s, t)
+
+    def run(policy_fn, second):
+        vis_ms, pol_ms, tot_ms, ok, a = [], [], [], 0, None
+        for i in range(args.warmup + args.frames):
+            k = i % len(frames)
+            t0 = time.perf_counter()
+            res = extract_state(frames[k], camera, tips[k])
+            t1 = time.perf_counter()
+            a = np.asarray(policy_fn(policy, *second, jnp.asarray(res.state), jnp.int32(steps[k])))
+            t2 = time.perf_counter()
+            if i >= args.warmup:
+                vis_ms.append(1e3 * (t1 - t0))
+                pol_ms.append(1e3 * (t2 - t1))
+                tot_ms.append(1e3 * (t2 - t0))
+                ok += int(res.ok)
+        assert np.all(np.isfinite(a))
+        return {"vision": _stats(np.array(vis_ms)), "policy": _stats(np.array(pol_ms)),
+                "total": _stats(np.array(tot_ms)), "frames_with_filament": ok}
+
+    lean = run(act, (params.ref_state, params.feedforward))
+    whole = run(act_params, (params,))
+    result = {
+        "machine": info, "argv": vars(args), "frames": args.frames, "distinct_frames": len(frames),
+        "frame_shape": list(frames[0].shape), "load_avg_at_end": list(os.getloadavg()),
+        "arrays_only": lean, "params_pytree": whole,
+    }
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    out.write_text(json.dumps(result, indent=2))
+    print("| path | part | median (ms) | p99 (ms) | max (ms) |\n|---|---|---|---|---|")
+    for name, r in (("policy(arrays)", lean), ("policy(EnvParams)", whole)):
+        for part in ("vision", "policy", "total"):
+            st = r[part]
+            print(f"| {name} | {part} | {st['median_ms']:.2f} | {st['p99_ms']:.2f} | {st['max_ms']:.2f} |")
+    ok = lean["frames_with_filament"]
+    print(f"{ok}/{args.frames} frames with filament found; wrote {out}")
+
+
+if __name__ == "__main__":
+    main()
