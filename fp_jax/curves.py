@@ -261,3 +261,15 @@ def reference_mask(polyline: jnp.ndarray, z_upto) -> jnp.ndarray:
     height is z_upto metres, i.e. the part of the desired curve with z in [z_min, z_upto]
     (Sec. IV-D). Jittable; z_upto may be traced."""
     return polyline[:, 1] <= z_upto + 1e-9
+
+
+def distance_to_polyline(points: jnp.ndarray, polyline: jnp.ndarray) -> jnp.ndarray:
+    """(K,) Euclidean distance (metres) of each point (K, 2) to the polyline (M, 2): the
+    minimum over its segments of the distance to the segment. Jittable; used to report how far
+    a printed centre line lies from the desired curve."""
+    p = jnp.asarray(points)[:, None, :]
+    a, b = polyline[:-1][None], polyline[1:][None]
+    ab = b - a
+    t = jnp.clip(jnp.sum((p - a) * ab, -1) / jnp.maximum(jnp.sum(ab * ab, -1), 1e-30), 0.0, 1.0)
+    d = p - (a + t[..., None] * ab)
+    return jnp.sqrt(jnp.min(jnp.sum(d * d, -1), axis=1))

@@ -62,6 +62,10 @@ class Hyper:
     theta: float = 0.15
     noise_dt: float = 1.0
     updates_per_step: int = 16  # used up to TrainConfig.max_updates_per_step (static)
+    # Beyond the paper (all off at these defaults = plain DDPG):
+    actor_l2: float = 0.0  # actor loss += actor_l2 * mean |mu(s)|^2: keeps mu near the feedforward
+    twin: float = 0.0  # 1 = TD3's clipped double Q: targets use min(Q1', Q2'), both critics fit
+    sigma_decay: float = 1.0  # OU sigma of episode e (0-based) is sigma * sigma_decay**e
 
 
 @dataclasses.dataclass(frozen=True)
@@ -130,6 +134,9 @@ class DDPGState:
     target_critic_params: dict
     actor_opt: optax.OptState
     critic_opt: optax.OptState
+    critic2_params: dict  # the second critic of `Hyper.twin` (trained always, used when twin=1)
+    target_critic2_params: dict
+    critic2_opt: optax.OptState
     action_scale: jax.Array
     step: jax.Array
     actor: Actor = struct.field(pytree_node=False)
@@ -162,11 +169,12 @@ def init(
         raise ValueError(f"ddpg.init: action_scale must have shape ({act_dim},), got {action_scale.shape}")
     actor = Actor(act_dim=act_dim, hidden=tuple(net.actor_hidden), final_init=net.final_init)
     critic = Critic(hidden=tuple(net.critic_hidden), final_init=net.final_init)
-    ka, kc = jax.random.split(key)
+    ka, kc, kc2 = jax.random.split(key, 3)
     obs = jnp.zeros((obs_dim,), jnp.float32)
     act = jnp.zeros((act_dim,), jnp.float32)
     actor_params = actor.init(ka, obs)
     critic_params = critic.init(kc, obs, act)
+    critic2_params = critic.init(kc2, obs, act)
     opt = _adam(net)
     return DDPGState(
         actor_params=actor_params,
@@ -175,6 +183,9 @@ def init(
         target_critic_params=critic_params,
         actor_opt=opt.init(actor_params),
         critic_opt=opt.init(critic_params),
+        critic2_params=critic2_params,
+        target_critic2_params=critic2_params,
+        critic2_opt=opt.init(critic2_params),
         action_scale=action_scale,
         step=jnp.int32(0),
         actor=actor,
@@ -194,21 +205,30 @@ def policy_action(state: DDPGState, obs: jax.Array, feedforward: jax.Array) -> j
     return feedforward + state.action_scale * act_normalised(state, obs)
 
 
-def critic_loss(critic_params, state: DDPGState, batch: Transition, hyper: Hyper):
-    """Mean squared TD error (Eq. 6/7) with target networks:
-    y = r + gamma (1 - done) Q'(s', mu'(s')); returns (loss, mean Q)."""
+def td_target(state: DDPGState, batch: Transition, hyper: Hyper):
+    """y = r + gamma (1 - done) Q'(s', mu'(s')) (Eq. 6/7) with target networks; with
+    hyper.twin = 1 Q' is min(Q1', Q2') (TD3's clipped double Q against overestimation)."""
     next_c = state.actor.apply(state.target_actor_params, batch.next_obs)
-    q_next = state.critic.apply(state.target_critic_params, batch.next_obs, next_c)
+    q1 = state.critic.apply(state.target_critic_params, batch.next_obs, next_c)
+    q2 = state.critic.apply(state.target_critic2_params, batch.next_obs, next_c)
+    q_next = jnp.where(hyper.twin > 0.5, jnp.minimum(q1, q2), q1)
     done = batch.done.astype(q_next.dtype)
-    y = jax.lax.stop_gradient(batch.reward + hyper.gamma * (1.0 - done) * q_next)
+    return jax.lax.stop_gradient(batch.reward + hyper.gamma * (1.0 - done) * q_next)
+
+
+def critic_loss(critic_params, state: DDPGState, batch: Transition, hyper: Hyper, y=None):
+    """Mean squared TD error of one critic against `td_target`; returns (loss, mean Q)."""
+    y = td_target(state, batch, hyper) if y is None else y
     q = state.critic.apply(critic_params, batch.obs, batch.action)
     return jnp.mean((q - y) ** 2), jnp.mean(q)
 
 
-def actor_loss(actor_params, state: DDPGState, obs: jax.Array):
-    """-mean Q(s_bar, mu(s_bar)): its gradient is minus the policy gradient of Algorithm 1."""
+def actor_loss(actor_params, state: DDPGState, obs: jax.Array, actor_l2=0.0):
+    """-mean Q(s_bar, mu(s_bar)) (its gradient is minus the policy gradient of Algorithm 1)
+    + actor_l2 * mean |mu|^2, a pull towards the feedforward action (mu = 0)."""
     c = state.actor.apply(actor_params, obs)
-    return -jnp.mean(state.critic.apply(state.critic_params, obs, c))
+    q = state.critic.apply(state.critic_params, obs, c)
+    return -jnp.mean(q) + actor_l2 * jnp.mean(jnp.sum(c * c, axis=-1))
 
 
 def soft_update(target, online, tau):
@@ -226,13 +246,18 @@ def update(state: DDPGState, batch: Transition, hyper: Hyper):
     """One critic step, then one actor step against the updated critic, then the soft target
     update (Algorithm 1's inner loop body). Returns (state, metrics)."""
     opt = _adam(state.net)
+    y = td_target(state, batch, hyper)
     (c_loss, q_mean), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
-        state.critic_params, state, batch, hyper
+        state.critic_params, state, batch, hyper, y
     )
     critic_params, critic_opt = _apply(opt, c_grads, state.critic_opt, state.critic_params, hyper.critic_lr)
-    state = state.replace(critic_params=critic_params, critic_opt=critic_opt)
+    _, c2_grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic2_params, state, batch, hyper, y)
+    critic2_params, critic2_opt = _apply(opt, c2_grads, state.critic2_opt, state.critic2_params, hyper.critic_lr)
+    state = state.replace(
+        critic_params=critic_params, critic_opt=critic_opt, critic2_params=critic2_params, critic2_opt=critic2_opt
+    )
 
-    a_loss, a_grads = jax.value_and_grad(actor_loss)(state.actor_params, state, batch.obs)
+    a_loss, a_grads = jax.value_and_grad(actor_loss)(state.actor_params, state, batch.obs, hyper.actor_l2)
     actor_params, actor_opt = _apply(opt, a_grads, state.actor_opt, state.actor_params, hyper.actor_lr)
 
     state = state.replace(
@@ -240,6 +265,7 @@ def update(state: DDPGState, batch: Transition, hyper: Hyper):
         actor_opt=actor_opt,
         target_actor_params=soft_update(state.target_actor_params, actor_params, hyper.tau),
         target_critic_params=soft_update(state.target_critic_params, critic_params, hyper.tau),
+        target_critic2_params=soft_update(state.target_critic2_params, critic2_params, hyper.tau),
         step=state.step + 1,
     )
     metrics = {"critic_loss": c_loss, "actor_loss": a_loss, "q_mean": q_mean}

@@ -39,6 +39,7 @@ class EnvParams:
     feedforward: jax.Array  # (n, 3) a_r,t (Eq. 10)
     ref_state: jax.Array  # (n+1, H) s_r,t for z up to z_1 .. z_{n+1}
     ref_image: jax.Array  # (n+1, H, W) H_t
+    final_weight: jax.Array  # () weight of the last, settled step's reward (see PrintEnv)
 
 
 @struct.dataclass
@@ -57,6 +58,12 @@ class PrintEnv:
     """Static description of a printing task (hashable; numbers live in EnvParams).
 
     correction_m: largest correction of the target point (m) the policy can add per axis.
+    final_weight: the training reward of the last step (taken after the strand has cooled for
+      settle_s) is final_weight x Eq. 12. Sag shows almost only there: while printing, the
+      nozzle holds the hot tip and the strand keeps its shape; once released, the still-soft
+      last part droops. Weighting the set shape by ~n_steps makes it count as much as the nine
+      in-print images together (the paper's goal is the cooled strand on the curve).
+      `info["corr"]` always holds the unweighted Eq. 12 value (the paper's Figs. 7/8 metric).
     speed_correction: largest speed correction as a fraction of ve.
     v_min_frac / v_max_frac: speed limits as fractions of ve (also sets substeps: every move,
     however long, is split into substeps no longer than the simulator's dt_max).
@@ -66,11 +73,12 @@ class PrintEnv:
     n_steps: int = 10
     ve: float = 0.01
     segment_length: float = 2.0e-3
-    correction_m: float = 0.002
+    correction_m: float = 0.003
     speed_correction: float = 0.25
     v_min_frac: float = 0.75
     v_max_frac: float = 1.5
-    settle_s: float = 3.0
+    settle_s: float = 6.0
+    final_weight: float = 10.0
     workspace: curves.Workspace = curves.Workspace()
     dt_max: float = 2.5e-3
     slack: float = 1.4  # pre-allocated strand length / curve length
@@ -141,6 +149,7 @@ class PrintEnv:
             feedforward=curves.feedforward_actions(P, self.ve),
             ref_state=s_ref,
             ref_image=h_ref,
+            final_weight=jnp.float32(self.final_weight),
         )
 
     # --- dynamics ------------------------------------------------------------------------
@@ -155,7 +164,7 @@ class PrintEnv:
     def reset(self, key: jax.Array, params: EnvParams) -> State:
         del key  # the plant is deterministic; exploration noise lives in the learner
         strand = filament.init(params.sim, params.pla, params.points[0])
-        obs, _, nodes, s = self._observe(params, strand, 0)
+        obs, r0, nodes, s = self._observe(params, strand, 0)
         return State(
             params=params,
             strand=strand,
@@ -163,7 +172,7 @@ class PrintEnv:
             obs=obs,
             reward=jnp.float32(0.0),
             done=jnp.bool_(False),
-            info=self._info(strand, nodes, s, jnp.zeros(3, bool)),
+            info=dict(self._info(strand, nodes, s, jnp.zeros(3, bool), corr=r0), diverged=jnp.bool_(False)),
         )
 
     def feedforward(self, state: State) -> jax.Array:
@@ -198,13 +207,21 @@ class PrintEnv:
         )
         t = state.t + 1
         obs, r, nodes, s = self._observe(params, strand, t)
-        return state.replace(
-            strand=strand, t=t, obs=obs, reward=r, done=last, info=self._info(strand, nodes, s, clipped, a)
-        )
+        # A strand state that is no longer finite (the simulation diverged, e.g. a collapse
+        # with dt past the limit) must not leak NaN into the learner: the print counts as
+        # failed (reward 0, observation 0) and info["diverged"] says so.
+        ok = jnp.all(jnp.isfinite(nodes)) & jnp.all(jnp.isfinite(obs)) & jnp.isfinite(r)
+        obs = jnp.where(ok, obs, 0.0)
+        r = jnp.where(ok, r, 0.0)
+        info = self._info(strand, nodes, s, clipped, a, corr=r)
+        info["diverged"] = ~ok
+        reward = jnp.where(last, params.final_weight * r, r)
+        return state.replace(strand=strand, t=t, obs=obs, reward=reward, done=last, info=info)
 
     @staticmethod
-    def _info(strand, nodes, s, clipped, action=None):
+    def _info(strand, nodes, s, clipped, action=None, corr=None):
         return {
+            "corr": jnp.float32(0.0) if corr is None else corr,
             "clipped": clipped,
             "action": jnp.zeros(3) if action is None else action,
             "nodes": nodes,

@@ -121,6 +121,12 @@ def explore(ddpg_state: DDPGState, ou: noise.OUState, key: jax.Array, obs: jax.A
     return feedforward + ddpg_state.action_scale * c, c, ou
 
 
+def episode_hyper(hyper: Hyper, episode) -> Hyper:
+    """Hyperparameters in force during (0-based) `episode`: the OU sigma decays as
+    sigma * sigma_decay**episode (exploration shrinks as the policy improves)."""
+    return hyper.replace(sigma=hyper.sigma * jnp.power(hyper.sigma_decay, jnp.asarray(episode, jnp.float32)))
+
+
 def make_train_step(config: TrainConfig, env, hyper: Hyper):
     """Returns `train_step(train_state, key) -> (train_state, metrics)` for one env step."""
     learn = make_learn(config)
@@ -129,7 +135,7 @@ def make_train_step(config: TrainConfig, env, hyper: Hyper):
         k_noise, k_learn = jax.random.split(key)
         s = ts.env_state
         ff = env.feedforward(s)
-        action, c, ou = explore(ts.ddpg, ts.noise, k_noise, s.obs, ff, hyper)
+        action, c, ou = explore(ts.ddpg, ts.noise, k_noise, s.obs, ff, episode_hyper(hyper, ts.episode))
         s_next = env.step(s, action)
         tr = Transition(
             obs=s.obs,
@@ -141,7 +147,9 @@ def make_train_step(config: TrainConfig, env, hyper: Hyper):
         buffer = replay.add(ts.buffer, tr)
         d, m = learn(ts.ddpg, buffer, k_learn, hyper)
         ts = ts.replace(ddpg=d, buffer=buffer, noise=ou, env_state=s_next)
-        metrics = dict(m, reward=tr.reward, action=action, feedforward=ff, correction=c)
+        corr = jnp.asarray(s_next.info.get("corr", s_next.reward), jnp.float32)
+        diverged = jnp.asarray(s_next.info.get("diverged", False), bool)
+        metrics = dict(m, reward=tr.reward, corr=corr, diverged=diverged, action=action, feedforward=ff, correction=c)
         return ts, metrics
 
     return train_step
@@ -164,7 +172,10 @@ def make_train(config: TrainConfig, env):
     """Returns `train(key, hyper, env_params) -> (TrainState, metrics)`, jittable end to end and
     vmappable over key, hyper and env_params.
 
-    Metrics (leading axis n_episodes): reward_mean, reward_sum, rewards (L,), actions and
+    Metrics (leading axis n_episodes): reward_mean, reward_sum, rewards (L,) (the training
+    reward), corr_mean / corr_final (the env's unweighted image correlation `info["corr"]`,
+    Eq. 12, averaged over the episode / at its last step; equal to the reward for envs without
+    it), actions and
     feedforward (L, act_dim) in action units, corrections (L, act_dim) normalised, critic_loss,
     actor_loss, q_mean (means over the episode's updates), n_updates; with eval_greedy also
     eval_reward_mean, eval_rewards, eval_actions; with record_final_info also final_info.
@@ -220,6 +231,8 @@ def make_train(config: TrainConfig, env):
                 "reward_mean": jnp.mean(m["reward"]),
                 "reward_sum": jnp.sum(m["reward"]),
                 "rewards": m["reward"],
+                "corr_mean": jnp.mean(m["corr"]),
+                "corr_final": m["corr"][-1],
                 "actions": m["action"],
                 "feedforward": m["feedforward"],
                 "corrections": m["correction"],
@@ -227,6 +240,7 @@ def make_train(config: TrainConfig, env):
                 "actor_loss": per_update_mean(m["actor_loss"]),
                 "q_mean": per_update_mean(m["q_mean"]),
                 "n_updates": n_upd,
+                "diverged": jnp.any(m["diverged"]),
             }
             if config.record_final_info:
                 out["final_info"] = ts.env_state.info

@@ -101,3 +101,15 @@ def test_rejects_discontinuous_nonfinite_outside_and_bad_shapes():
         curves.feedforward_actions(jnp.zeros((4, 3)), 0.005)
     with pytest.raises(ValueError, match="v_min < v_max"):
         curves.Workspace(v_min=0.02, v_max=0.01)
+
+
+def test_distance_to_polyline_matches_geometry():
+    poly = curves.dense_polyline(curves.semicircle(R=0.02), n=2048)
+    # points at known radial offsets from the circle's centre (0, R), on its right half
+    ang = jnp.linspace(-1.2, 1.2, 7)
+    R = 0.02
+    for off in (0.0, 1e-3, -2e-3):
+        pts = jnp.stack([(R + off) * jnp.cos(ang), R + (R + off) * jnp.sin(ang)], -1)
+        d = jax.jit(curves.distance_to_polyline)(pts, poly)
+        chex.assert_shape(d, (7,))
+        np.testing.assert_allclose(np.asarray(d), abs(off), atol=2e-6)

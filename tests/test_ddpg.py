@@ -142,10 +142,40 @@ def test_update_vmaps_over_hyper_grid(state):
     hypers = ddpg.Hyper(actor_lr=jnp.array([1e-4, 1e-3]), critic_lr=jnp.array([1e-3, 3e-3]),
                         tau=jnp.array([0.01, 0.05]), gamma=jnp.array([0.9, 0.99]),
                         sigma=jnp.array([0.2, 0.2]), theta=jnp.array([0.15, 0.15]),
-                        noise_dt=jnp.ones(2), updates_per_step=jnp.array([8, 16]))
+                        noise_dt=jnp.ones(2), updates_per_step=jnp.array([8, 16]),
+                        actor_l2=jnp.array([0.0, 0.5]), twin=jnp.array([0.0, 1.0]), sigma_decay=jnp.ones(2))
     new, m = jax.jit(jax.vmap(ddpg.update, in_axes=(None, None, 0)))(state, _batch(jax.random.PRNGKey(6)), hypers)
     chex.assert_shape(m["critic_loss"], (2,))
     k = new.actor_params["params"]["Dense_2"]["kernel"]
     chex.assert_shape(k, (2, 32, ACT))
     assert not np.allclose(k[0], k[1])
     assert bool(jnp.all(jnp.isfinite(m["actor_loss"])))
+
+
+def test_actor_l2_shrinks_the_optimum_towards_feedforward(state):
+    # argmax_c -|c - c*|^2 - l |c|^2 = c* / (1 + l): the pull keeps mu nearer the feedforward (c = 0)
+    s = state.replace(critic=QuadraticCritic(C_STAR))
+    batch = _batch(jax.random.PRNGKey(5))
+    hyper = ddpg.Hyper(actor_lr=1e-2, actor_l2=1.0)
+    fit = jax.jit(lambda s: jax.lax.scan(lambda s, _: (ddpg.update(s, batch, hyper)[0], None), s, None, length=300)[0])
+    c = ddpg.act_normalised(fit(s), batch.obs)
+    np.testing.assert_allclose(c, jnp.broadcast_to(jnp.asarray(C_STAR) / 2.0, (64, 3)), atol=0.03)
+
+
+def test_twin_target_is_the_clipped_double_q(state):
+    # a second target critic that is below the first on some inputs and above it on others
+    p2 = jax.tree_util.tree_map(lambda p: p, state.target_critic_params)
+    p2["params"]["Dense_2"]["bias"] = p2["params"]["Dense_2"]["bias"] - 0.1
+    k = p2["params"]["Dense_2"]["kernel"]
+    p2["params"]["Dense_2"]["kernel"] = k + 0.3 * jax.random.normal(jax.random.PRNGKey(9), k.shape)
+    s = state.replace(target_critic2_params=p2)
+    batch = _batch(jax.random.PRNGKey(8))
+    y1 = jax.jit(ddpg.td_target)(s, batch, ddpg.Hyper(twin=0.0))
+    y2 = jax.jit(ddpg.td_target)(s, batch, ddpg.Hyper(twin=1.0))
+    c = s.actor.apply(s.target_actor_params, batch.next_obs)
+    q1 = s.critic.apply(s.target_critic_params, batch.next_obs, c)
+    q2 = s.critic.apply(s.target_critic2_params, batch.next_obs, c)
+    chex.assert_shape([y1, y2], (64,))
+    np.testing.assert_allclose(y1, batch.reward + 0.9 * q1, rtol=1e-5, atol=1e-6)
+    np.testing.assert_allclose(y2, batch.reward + 0.9 * jnp.minimum(q1, q2), rtol=1e-5, atol=1e-6)
+    assert bool(jnp.any(y2 < y1 - 1e-4)) and bool(jnp.any(q2 > q1))  # min picks each critic somewhere
