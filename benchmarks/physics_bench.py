@@ -69,8 +69,14 @@ def bench_mjx(n_segments: int, total_substeps: int, batches: list[int], device) 
             pla = pla.replace(extrusion_speed=jnp.linspace(0.5, 1.5, b, dtype=jnp.float32) * SPEED)
         pla = jax.device_put(pla, device)
         fn = single if b == 0 else batched
-        t_first, res = _timed(fn, sim, pla, cmds)
-        t_run, res = _timed(fn, sim, pla, cmds)
+        try:
+            t_first, res = _timed(fn, sim, pla, cmds)
+            t_run, res = _timed(fn, sim, pla, cmds)
+        except Exception as e:  # noqa: BLE001 - e.g. out of device memory at a large batch: record, go on
+            msg = f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"
+            print(f"  mjx-{device.platform} N={n_segments} batch={b} failed: {msg}", flush=True)
+            out.append({"backend": f"mjx-{device.platform}", "n_segments": n_segments, "batch": b, "error": msg})
+            continue
         envs = max(b, 1)
         r = {
             "backend": f"mjx-{device.platform}", "n_segments": n_segments, "batch": b, "total_substeps": total,
@@ -149,6 +155,9 @@ def table(results: list[dict]) -> str:
     rows = ["| backend | N | batch / procs | substeps/s per env | env-substeps/s (aggregate) | compile (s) |",
             "|---|---|---|---|---|---|"]
     for r in results:
+        if "error" in r:
+            rows.append(f"| {r['backend']} | {r['n_segments']} | {r['batch']} | failed: {r['error'][:60]} | - | - |")
+            continue
         comp = f"{r['compile_s']:.1f}" if "compile_s" in r else "-"
         rows.append(f"| {r['backend']} | {r['n_segments']} | {r['batch']} | {r['substeps_per_s']:.0f} "
                     f"| {r['env_substeps_per_s']:.0f} | {comp} |")
