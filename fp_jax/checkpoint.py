@@ -55,8 +55,9 @@ def _manager(directory, keep: int | None = 3, read_only: bool = False) -> ocp.Ch
     path = Path(os.path.abspath(os.fspath(directory)))
     if read_only and not path.is_dir():
         raise FileNotFoundError(f"no checkpoint directory at {path}")
+    # read-only access is a manager that never saves (orbax's read_only mode only adds warnings)
     options = ocp.CheckpointManagerOptions(
-        max_to_keep=keep, create=not read_only, enable_async_checkpointing=False, read_only=read_only
+        max_to_keep=None if read_only else keep, create=not read_only, enable_async_checkpointing=False
     )
     return ocp.CheckpointManager(path, options=options)
 

@@ -70,7 +70,8 @@ class LoopConfig:
     """Settings of a hardware run (lengths in metres, speeds m/s, temperatures deg C).
 
     episodes: episodes to have completed at the end (a resumed run continues up to it).
-    curve, n_steps, ve, settle_s: the task, used when `run` gets no env (see `make_env`).
+    curve, n_steps, ve, settle_s: the task, used when `run` gets no env (see `make_env`);
+      settle_s None: the env's default cooling time.
     hyper, train: the DDPG hyperparameters and static settings (TrainConfig.n_episodes is
       ignored: `episodes` counts here).
     seed: the run's PRNG seed (split exactly as in `train.make_train`).
@@ -95,7 +96,7 @@ class LoopConfig:
     curve: str = "leaning_line"
     n_steps: int = 10
     ve: float = 0.01
-    settle_s: float = 3.0
+    settle_s: float | None = None
     hyper: ddpg.Hyper = ddpg.Hyper()
     train: train.TrainConfig = train.TrainConfig()
     seed: int = 0
@@ -125,6 +126,8 @@ class LoopConfig:
             )
         for name in ("travel_speed_m_s", "calibration_max_px", "settle_s", "temp_c"):
             v = getattr(self, name)
+            if v is None and name == "settle_s":
+                continue
             if not (math.isfinite(v) and v >= 0) or (name == "travel_speed_m_s" and v <= 0):
                 raise ValueError(f"LoopConfig.{name} must be finite and positive, got {v!r}")
         if not (isinstance(self.keep_checkpoints, int) and self.keep_checkpoints >= 1):
@@ -137,7 +140,8 @@ class LoopConfig:
 
 def make_env(config: LoopConfig) -> PrintEnv:
     """The PrintEnv of the task named in `config` (curve, n_steps, ve, settle_s)."""
-    return PrintEnv(curve=CURVES[config.curve](), n_steps=config.n_steps, ve=config.ve, settle_s=config.settle_s)
+    kw = {} if config.settle_s is None else {"settle_s": config.settle_s}
+    return PrintEnv(curve=CURVES[config.curve](), n_steps=config.n_steps, ve=config.ve, **kw)
 
 
 @struct.dataclass
