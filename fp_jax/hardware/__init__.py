@@ -36,6 +36,12 @@ _LAZY = {
     "crop": "camera_cv",
     "FakeMarlin": "fake_firmware",
     "Fault": "fake_firmware",
+    "SimRig": "sim_rig",
+    "rig_pla": "sim_rig",
+    "LoopConfig": "loop",
+    "LoopFailure": "loop",
+    "LoopResult": "loop",
+    "Rig": "loop",
 }
 
 __all__ = [
