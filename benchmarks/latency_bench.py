@@ -23,9 +23,9 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
-from benchmarks.filament_bench import machine  # noqa: E402
+from benchmarks.filament_bench import machine
 
 
 def _stats(ms: np.ndarray) -> dict:

@@ -25,7 +25,13 @@ from pathlib import Path
 
 import numpy as np
 
-from benchmarks.filament_bench import N_COMMANDS, SEGMENT_LENGTH, SPEED, commands, machine
+from benchmarks.filament_bench import (
+    N_COMMANDS,
+    SEGMENT_LENGTH,
+    SPEED,
+    commands,
+    machine,
+)
 
 
 def _cfg(n_segments: int, substeps_per_command: int):
@@ -65,7 +71,7 @@ def bench_mjx(n_segments: int, total_substeps: int, batches: list[int], device) 
     for b in batches:
         pla = F.PLA(extrusion_speed=SPEED)
         if b > 0:
-            pla = jax.tree_util.tree_map(lambda x: jnp.full((b,), x, jnp.float32), pla)
+            pla = jax.tree_util.tree_map(lambda x, b=b: jnp.full((b,), x, jnp.float32), pla)
             pla = pla.replace(extrusion_speed=jnp.linspace(0.5, 1.5, b, dtype=jnp.float32) * SPEED)
         pla = jax.device_put(pla, device)
         fn = single if b == 0 else batched

@@ -26,6 +26,7 @@ envs of the same task share compiled programs.
 from __future__ import annotations
 
 import functools
+from typing import ClassVar
 
 import gymnasium
 import jax
@@ -61,7 +62,7 @@ def _observe(env: PrintEnv, state, strand, t):
     """The post-physics part of `PrintEnv.step` for a C strand copied into a FilamentState:
     PrintEnv's observation and Eq. 12 value, and its training reward (the last, settled step
     weighted by `params.final_weight` where the env has one). Returns (state, nodes, corr)."""
-    obs, corr, nodes, s = env._observe(state.params, strand, t)
+    obs, corr, nodes, _ = env._observe(state.params, strand, t)
     done = t == env.n_steps
     weight = getattr(state.params, "final_weight", None)
     reward = corr if weight is None else jnp.where(done, weight * corr, corr)
@@ -75,7 +76,7 @@ class PrintGymEnv(gymnasium.Env):
     params: as `PrintEnv.make_params` (params, when given, is used as is).
     """
 
-    metadata = {"render_modes": []}
+    metadata: ClassVar[dict] = {"render_modes": []}
 
     def __init__(self, env: PrintEnv | None = None, backend: str = "mjx", action_mode: str = "full",
                  pla: filament.PLA | None = None, camera=None, params=None):

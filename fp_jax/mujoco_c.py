@@ -54,7 +54,7 @@ class _Constants:
     armature_factor: float
 
     @staticmethod
-    def of(cfg: SimConfig, pla: PLA) -> "_Constants":
+    def of(cfg: SimConfig, pla: PLA) -> _Constants:
         f = {name: float(getattr(pla, name)) for name in (
             "density", "heat_capacity", "glass_transition", "glass_width", "modulus_glass", "modulus_rubber",
             "viscosity_extrude", "wlf_c1", "wlf_c2", "t_extrude", "t_air", "h_conv", "nozzle_radius", "gravity",
@@ -101,7 +101,9 @@ class CFilament:
     mj_step calls since construction (for benchmarks).
     """
 
-    def __init__(self, cfg: SimConfig = SimConfig(), pla: PLA = PLA(), start_xz=(0.0, 0.0)):
+    def __init__(self, cfg: SimConfig | None = None, pla: PLA | None = None, start_xz=(0.0, 0.0)):
+        cfg = SimConfig() if cfg is None else cfg
+        pla = PLA() if pla is None else pla
         _check_pla(pla)
         self.cfg = cfg
         self.pla = pla

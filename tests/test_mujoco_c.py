@@ -86,7 +86,7 @@ def test_mass_conserved_and_counted(runs):
 
 
 def test_to_filament_state_roundtrip(runs):
-    sim, (m_end, _), _, c = runs
+    sim, _, _, c = runs
     like = F.init(sim, PLA, jnp.zeros(2))
     fs = c.to_filament_state(like)
     chex.assert_trees_all_equal_shapes_and_dtypes(fs, like)
