@@ -1,0 +1,208 @@
+"""Wall time per seed of the semicircle experiment (10 episodes of 10 moves): fp_jax's jitted
+DDPG (1 seed, or V vmapped seeds) vs Stable-Baselines3 DDPG (PyTorch) on the Gymnasium wrapper
+with the C MuJoCo strand (`fp_jax.gym.PrintGymEnv(backend="c")`).
+
+Both learn the same thing: a normalised correction c in [-1, 1]^3 on top of the feedforward
+action (Eq. 9, `action_mode="correction"`), with the same hyperparameters (fp_jax.ddpg.Hyper /
+train.TrainConfig defaults): actor lr 1e-4, critic lr 3e-3 (SB3 has one learning rate; the
+subclass below sets the two optimisers separately), tau 0.01, gamma 0.9, batch 16, buffer 1024,
+16 gradient updates per env step once 16 transitions are stored (the same count; checked),
+64-64 ReLU nets with tanh actor output and U[-3e-3, 3e-3] last layers, Adam(0.9, 0.999, 1e-8),
+OU noise theta 0.15 (per env step), reset every episode, added to the actor output and clipped
+to [-1, 1]. SB3 explores with the policy from step 1 (its uniform-random warm-up is switched
+off, as fp_jax has none). Differences that remain: SB3's OU noise is Euler-discretised, so its
+sigma is set to sigma sqrt((2 - theta) / 2) to give the same stationary std as fp_jax's exact
+OU; PyTorch's default init of the hidden layers; float32 torch vs float32 JAX numerics.
+
+fp_jax is timed as compile (lower + compile of the jitted vmapped train) and run (the compiled
+call); "per seed" = run / V. SB3 is timed per seed (its own process state), including the first
+call's jit compiles of the rasteriser (reported separately as the env's first reset/step).
+SB3 and torch are imported only inside the SB3 part: the fp_jax part runs without them.
+
+    python -m benchmarks.train_bench [--episodes 10] [--seeds 1] [--sb3-seeds 1]
+        [--skip-fp-jax] [--skip-sb3] [--out runs/bench/train.json]
+    python -m benchmarks.train_bench --seeds 1 64 1024 4096 --skip-sb3     # on the GPU machine
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import time
+from pathlib import Path
+
+import numpy as np
+
+from benchmarks.filament_bench import machine
+
+
+def make_task(n_steps: int, ve: float, h_conv: float):
+    """The semicircle experiment's env and params (as experiments.semicircle with defaults)."""
+    from fp_jax import filament
+    from fp_jax.env import semicircle_env
+
+    env = semicircle_env(n_steps=n_steps, ve=ve)
+    return env, env.make_params(filament.PLA(extrusion_speed=ve, h_conv=h_conv))
+
+
+def summary(rewards: np.ndarray) -> dict:
+    """rewards (seeds, episodes) of per-step mean reward -> episode 1 vs last (median over seeds)."""
+    r = np.asarray(rewards, np.float64)
+    return {"episode_reward_mean": r.tolist(), "first_median": float(np.median(r[:, 0])),
+            "last_median": float(np.median(r[:, -1])), "best_median": float(np.median(r.max(1)))}
+
+
+# --- fp_jax --------------------------------------------------------------------------------
+def bench_fp_jax(env, params, episodes: int, n_seeds: int, seed: int = 0) -> dict:
+    import jax
+
+    from fp_jax import ddpg, train
+
+    tcfg = train.TrainConfig(n_episodes=episodes)
+    hyper = ddpg.Hyper(updates_per_step=tcfg.max_updates_per_step)
+    fn = jax.jit(jax.vmap(train.make_train(tcfg, env), in_axes=(0, None, None)))
+    keys = jax.random.split(jax.random.PRNGKey(seed), n_seeds)
+    t0 = time.perf_counter()
+    compiled = fn.lower(keys, hyper, params).compile()
+    t_compile = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    _, metrics = compiled(keys, hyper, params)
+    metrics = jax.device_get(metrics)
+    t_run = time.perf_counter() - t0
+    res = {
+        "backend": f"fp_jax-{jax.devices()[0].platform}", "seeds": n_seeds, "episodes": episodes,
+        "compile_s": t_compile, "run_s": t_run, "wall_per_seed_s": t_run / n_seeds,
+        "wall_per_seed_incl_compile_s": (t_run + t_compile) / n_seeds,
+        "gradient_updates_per_seed": int(np.sum(metrics["n_updates"][0])),
+        "device": str(jax.devices()[0]),
+        **summary(metrics["reward_mean"]),
+    }
+    print(f"  fp_jax V={n_seeds:5d}: compile {t_compile:6.1f}s run {t_run:8.1f}s = {res['wall_per_seed_s']:8.2f} s/seed; "
+          f"reward ep1 {res['first_median']:.3f} -> ep{episodes} {res['last_median']:.3f}; "
+          f"{res['gradient_updates_per_seed']} updates", flush=True)
+    return res
+
+
+# --- Stable-Baselines3 -----------------------------------------------------------------------
+def bench_sb3(env, params, episodes: int, seed: int) -> dict:
+    import stable_baselines3 as sb3
+    import torch
+    from stable_baselines3.common.monitor import Monitor
+    from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
+
+    from fp_jax import ddpg, train
+    from fp_jax.gym import PrintGymEnv
+
+    tcfg, hyper = train.TrainConfig(n_episodes=episodes), ddpg.Hyper()
+    net = tcfg.net
+    min_size = max(tcfg.warmup, tcfg.batch_size)
+
+    class TwoRateDDPG(sb3.DDPG):
+        """SB3 DDPG with fp_jax's separate actor / critic learning rates and no random warm-up."""
+
+        def _update_learning_rate(self, optimizers):
+            for opt, lr in ((self.actor.optimizer, hyper.actor_lr), (self.critic.optimizer, hyper.critic_lr)):
+                for g in opt.param_groups:
+                    g["lr"] = lr
+
+        def _sample_action(self, learning_starts, action_noise=None, n_envs=1):
+            return super()._sample_action(0, action_noise, n_envs)
+
+    t0 = time.perf_counter()
+    genv = Monitor(PrintGymEnv(env, backend="c", action_mode="correction", params=params))
+    genv.reset(seed=seed)
+    genv.step(np.zeros(3, np.float32))  # first calls jit-compile PrintEnv's reset / clip / observation
+    t_env_first = time.perf_counter() - t0
+    genv.reset(seed=seed)
+    genv.episode_returns, genv.episode_lengths = [], []
+
+    noise = OrnsteinUhlenbeckActionNoise(
+        mean=np.zeros(3), sigma=hyper.sigma * np.sqrt((2.0 - hyper.theta) / 2.0) * np.ones(3),
+        theta=hyper.theta, dt=hyper.noise_dt,
+    )
+    model = TwoRateDDPG(
+        "MlpPolicy", genv, learning_rate=hyper.critic_lr, buffer_size=tcfg.buffer_capacity,
+        learning_starts=min_size - 1,  # SB3 trains after step t when t > learning_starts
+        batch_size=tcfg.batch_size, tau=hyper.tau, gamma=hyper.gamma, train_freq=(1, "step"),
+        gradient_steps=hyper.updates_per_step, action_noise=noise, seed=seed, device="cpu",
+        policy_kwargs={"net_arch": list(net.actor_hidden), "activation_fn": torch.nn.ReLU,
+                       "optimizer_kwargs": {"betas": (net.adam_b1, net.adam_b2), "eps": net.adam_eps}},
+    )
+    if list(net.actor_hidden) != list(net.critic_hidden):
+        raise ValueError("SB3's net_arch list is shared by actor and critic; fp_jax's sizes differ")
+    pol = model.policy
+    with torch.no_grad():
+        for seq in (pol.actor.mu, *pol.critic.q_networks):
+            last = [m for m in seq if isinstance(m, torch.nn.Linear)][-1]
+            last.weight.uniform_(-net.final_init, net.final_init)
+            last.bias.uniform_(-net.final_init, net.final_init)
+    pol.actor_target.load_state_dict(pol.actor.state_dict())
+    pol.critic_target.load_state_dict(pol.critic.state_dict())
+    steps = episodes * env.n_steps
+    t0 = time.perf_counter()
+    model.learn(total_timesteps=steps)
+    t_run = time.perf_counter() - t0
+    returns = np.asarray(genv.get_episode_rewards()) / env.n_steps
+    res = {
+        "backend": "sb3-ddpg-torch-cpu+c-mujoco", "seeds": 1, "seed": seed, "episodes": episodes,
+        "run_s": t_run, "wall_per_seed_s": t_run, "env_first_calls_s": t_env_first,
+        "gradient_updates_per_seed": int(model._n_updates), "torch_threads": torch.get_num_threads(),
+        "versions": {"stable_baselines3": sb3.__version__, "torch": torch.__version__},
+        **summary(returns[None]),
+    }
+    print(f"  sb3 seed {seed}: run {t_run:8.1f}s (+{t_env_first:.1f}s env jit); reward ep1 {res['first_median']:.3f} "
+          f"-> ep{episodes} {res['last_median']:.3f}; {res['gradient_updates_per_seed']} updates", flush=True)
+    return res
+
+
+def table(results: list[dict]) -> str:
+    rows = ["| learner | seeds | wall/seed (s) | compile (s) | updates/seed | reward ep 1 | reward last | best ep |",
+            "|---|---|---|---|---|---|---|---|"]
+    for r in results:
+        comp = f"{r['compile_s']:.0f}" if "compile_s" in r else "-"
+        rows.append(f"| {r['backend']} | {r['seeds']} | {r['wall_per_seed_s']:.2f} | {comp} "
+                    f"| {r['gradient_updates_per_seed']} | {r['first_median']:.3f} | {r['last_median']:.3f} "
+                    f"| {r['best_median']:.3f} |")
+    return "\n".join(rows)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--episodes", type=int, default=10)
+    ap.add_argument("--n-steps", type=int, default=10, help="moves per episode")
+    ap.add_argument("--ve", type=float, default=0.01, help="extrusion speed, m/s")
+    ap.add_argument("--h-conv", type=float, default=250.0, help="W/(m^2 K)")
+    ap.add_argument("--seeds", type=int, nargs="+", default=[1], help="vmapped seed counts V for fp_jax")
+    ap.add_argument("--sb3-seeds", type=int, default=1, help="SB3 runs (seeds 0..k-1), one after another")
+    ap.add_argument("--skip-fp-jax", action="store_true")
+    ap.add_argument("--skip-sb3", action="store_true")
+    ap.add_argument("--out", default="runs/bench/train.json")
+    args = ap.parse_args(argv)
+    if args.episodes < 1 or args.n_steps < 2 or min(args.seeds) < 1:
+        ap.error("--episodes >= 1, --n-steps >= 2 and --seeds >= 1 are required")
+    info = machine()  # imports jax; no persistent compilation cache, compile time is measured
+    print("machine:", info, flush=True)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    env, params = make_task(args.n_steps, args.ve, args.h_conv)
+    info["task"] = {"n_segments": env.sim_config.n_segments, "substeps_per_move": env.sim_config.substeps,
+                    "settle_s": env.settle_s}
+    results: list[dict] = []
+
+    def save():
+        out.write_text(json.dumps({"machine": info, "argv": vars(args), "results": results}, indent=2))
+
+    if not args.skip_fp_jax:
+        for v in args.seeds:
+            results.append(bench_fp_jax(env, params, args.episodes, v))
+            save()
+    if not args.skip_sb3:
+        for s in range(args.sb3_seeds):
+            results.append(bench_sb3(env, params, args.episodes, s))
+            save()
+    print(table(results))
+    print("wrote", out)
+
+
+if __name__ == "__main__":
+    main()
