@@ -16,6 +16,13 @@ each device runs vmap(train) on its N / D slice inside `shard_map`, so training 
 cross-device communication by construction. Results are gathered to host numpy at the end
 (`process_allgather` when several processes share the mesh); padding is dropped.
 Flat index i = g * S + s (config-major), so metrics reshape to (G, S, ...).
+
+Reproducibility: the same sweep on the same devices repeats bit for bit, and 2 processes x 2
+devices equal 1 process x 4 devices bit for bit. Across device counts, integer/bool metrics and
+everything before the first DDPG update are bitwise equal, later floats agree to float32
+rounding only (~1 ulp, 2e-7 after 3 toy episodes): XLA compiles the partitioned program's
+fusions differently from the single-device one, and a vmapped batch of 3 is not bitwise a batch
+of 12 (docs/multihost.md).
 """
 
 from __future__ import annotations
@@ -236,6 +243,7 @@ class Sweep:
 
         def put(x, sharding):
             x = np.asarray(x)
+            x = x.astype(jax.dtypes.canonicalize_dtype(x.dtype), copy=False)  # e.g. int64 -> int32
             return jax.make_array_from_callback(x.shape, sharding, lambda idx: x[idx])
 
         g_keys = put(pad_host(raw), sh)

@@ -6,6 +6,12 @@ must force 4 host CPU devices before JAX starts), its sharded-vs-unsharded check
 runs the sweep sharded over all devices and unsharded on the first one, and writes
 sharded/<metric> and unsharded/<metric> arrays, n_devices, padded_length, the rows of each
 device's shard and the collective ops found in the compiled sharded program.
+
+    python tests/_sweep_sharded_check.py OUT.npz COORDINATOR_HOST:PORT NUM_PROCESSES PROCESS_ID
+
+is one process of a multi-process run (jax.distributed over CPU, gloo collectives): the sweep
+sharded over every process's devices, gathered with process_allgather; each process writes
+sharded/<metric>, n_devices, process_count and its local device count to OUT.npz.<PROCESS_ID>.
 """
 
 import os
@@ -53,5 +59,22 @@ def main(out: str):
              collectives=np.asarray([c for c in COLLECTIVES if c in text] or [""]), **flat)
 
 
+def main_multiprocess(out: str, address: str, num_processes: int, process_id: int):
+    from fp_jax.jax_setup import enable_compilation_cache
+
+    enable_compilation_cache()
+    jax.config.update("jax_cpu_collectives_implementation", "gloo")
+    assert sweep.initialize_distributed(address, num_processes, process_id)
+    train_fn, keys, hypers, params = case()
+    m = sweep.run(train_fn, keys, hypers, params)  # all devices of all processes
+    flat = {f"sharded/{jax.tree_util.keystr(p)}": np.asarray(x) for p, x in jax.tree_util.tree_flatten_with_path(m)[0]}
+    np.savez(f"{out}.{process_id}", n_devices=len(jax.devices()), process_count=jax.process_count(),
+             local_devices=len(jax.local_devices()), **flat)
+    jax.distributed.shutdown()
+
+
 if __name__ == "__main__":
-    main(sys.argv[1])
+    if len(sys.argv) == 5:
+        main_multiprocess(sys.argv[1], sys.argv[2], int(sys.argv[3]), int(sys.argv[4]))
+    else:
+        main(sys.argv[1])

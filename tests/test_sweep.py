@@ -198,6 +198,43 @@ def test_sharded_equals_unsharded_per_seed(sharded_vs_unsharded, metrics):
         np.testing.assert_allclose(a, b, rtol=1e-5, atol=1e-6, err_msg=k)
 
 
+@pytest.fixture(scope="module")
+def two_processes(tmp_path_factory):
+    """The sweep over 2 processes x 2 host CPU devices (jax.distributed on localhost, gloo)."""
+    import socket
+
+    out = tmp_path_factory.mktemp("sweep_mp") / "out"
+    with socket.socket() as s:
+        s.bind(("127.0.0.1", 0))
+        port = s.getsockname()[1]
+    env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=2", JAX_PLATFORMS="cpu")
+    procs = [subprocess.Popen([sys.executable, str(HERE / "_sweep_sharded_check.py"), str(out), f"127.0.0.1:{port}",
+                               "2", str(i)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+             for i in range(2)]
+    logs = []
+    try:
+        for p in procs:
+            logs.append(p.communicate(timeout=900)[0])
+    finally:
+        for p in procs:
+            if p.poll() is None:
+                p.kill()
+    for p, log in zip(procs, logs):
+        assert p.returncode == 0, log[-4000:]
+    return [dict(np.load(f"{out}.{i}.npz")) for i in range(2)]
+
+
+def test_two_processes_gather_the_same_results_as_one(two_processes, sharded_vs_unsharded):
+    """2 hosts x 2 devices (jax.distributed, process_allgather) = 1 host x 4 devices, bit for bit."""
+    one = sharded_vs_unsharded
+    for i, z in enumerate(two_processes):
+        assert (int(z["n_devices"]), int(z["process_count"]), int(z["local_devices"])) == (4, 2, 2)
+        keys = [k for k in z if k.startswith("sharded/")]
+        assert set(keys) == {k for k in one if k.startswith("sharded/")}
+        for k in keys:
+            np.testing.assert_array_equal(z[k], one[k], err_msg=f"process {i}: {k}")
+
+
 # ------------------------------------------------------------------ multi-host settings
 
 
@@ -216,3 +253,58 @@ def test_distributed_settings_from_flags_and_env():
     ]:
         with pytest.raises(ValueError, match=match):
             sweep.distributed_settings(environ={}, **kw)
+
+
+# ------------------------------------------------------------------ experiments.sweep CLI
+
+
+def test_cli_parses_typed_config_and_grid():
+    from experiments import sweep as cli
+
+    cfg, axes = cli.parse([])
+    assert isinstance(cfg, cli.SweepConfig) and cfg.grid == cli.DEFAULT_GRID
+    assert axes == {"actor_lr": [1e-4, 3e-4]}
+    cfg, axes = cli.parse(["--task", "straight_line", "--seeds", "4", "--grid", "actor_lr=1e-4,3e-4",
+                           "--grid", "critic_lr=1e-3,3e-3", "--devices", "2", "--episodes", "5",
+                           "--n-steps", "6", "--updates-per-step", "8"])
+    assert (cfg.task, cfg.seeds, cfg.devices, cfg.episodes, cfg.n_steps, cfg.updates_per_step) == (
+        "straight_line", 4, 2, 5, 6, 8)
+    assert axes == {"actor_lr": [1e-4, 3e-4], "critic_lr": [1e-3, 3e-3]}
+    h, configs = sweep.grid(Hyper(), **axes)
+    assert len(configs) == 4 and h.critic_lr.shape == (4,)
+
+
+@pytest.mark.parametrize(
+    "argv, message",
+    [
+        (["--grid", "actor_rate=1e-4"], "unknown Hyper field 'actor_rate'"),
+        (["--grid", "actor_lr="], "no values for 'actor_lr'"),
+        (["--grid", "actor_lr=1e-4,fast"], "'fast' of 'actor_lr' is not a number"),
+        (["--grid", "actor_lr"], "expected FIELD=v1,v2"),
+        (["--seeds", "0"], "--seeds must be >= 1"),
+        (["--task", "circle"], "invalid choice: 'circle'"),
+    ],
+)
+def test_cli_rejects_bad_flags_with_a_message(argv, message, capsys):
+    from experiments import sweep as cli
+
+    with pytest.raises(SystemExit) as e:
+        cli.parse(argv)
+    assert e.value.code == 2
+    assert message in capsys.readouterr().err
+
+
+def test_cli_summary_numbers():
+    from experiments import sweep as cli
+
+    rng = np.random.default_rng(0)
+    rewards = rng.uniform(0.2, 0.9, size=(2, 5, 4)).astype(np.float32)  # (G, S, E)
+    rows = cli.summarize(rewards)
+    for g, r in enumerate(rows):
+        first, last = rewards[g, :, 0], rewards[g, :, -1]
+        assert r["first"] == pytest.approx(float(sorted(first)[2]))  # median of 5
+        assert r["last"] == pytest.approx(float(sorted(last)[2]))
+        assert r["gain_last_over_first"] == pytest.approx(float(sorted(last / first)[2]), rel=1e-6)
+        assert r["spread_last"] == pytest.approx(float(last.max() - last.min()))
+    text = cli.table([{"actor_lr": 1e-4}, {"actor_lr": 3e-4}], rows)
+    assert "actor_lr=0.0001" in text and "actor_lr=0.0003" in text and len(text.splitlines()) == 3

@@ -1,0 +1,205 @@
+"""Hyperparameter sweep on the simulated rig: every grid config x every seed in one jitted
+vmap(train), the sweep axis sharded over all devices (and hosts; docs/multihost.md).
+
+    python -m experiments.sweep --task semicircle --seeds 2 --grid actor_lr=1e-4,3e-4 \
+        [--grid critic_lr=1e-3,3e-3 ...] [--episodes 3] [--n-steps 10] [--devices k]
+
+Prints a per-config table (median over seeds of the episode-1 and last-episode mean reward,
+their ratio, the seeds' spread) and the throughput (trainings/s, env steps/s, compile time
+apart), and writes runs/sweep/metrics.json and runs/sweep/reward_curves.png.
+`--devices k` restricts the mesh to the first k devices, for throughput vs device count.
+
+Defaults are a smoke run: 2 configs x 2 seeds x 2 episodes (learning starts in episode 2) x 10
+moves. Measured once on the shared 2-core CPU (load ~14) with 3 episodes, straight line: compile
+461 s, run 322 s (0.012 trainings/s, 0.37 env steps/s), so the defaults take ~10 min there, most
+of it compiling the MJX program (a second identical run hits the persistent compilation cache).
+Real sweeps: --episodes 10 --seeds 8 on a GPU.
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import time
+from pathlib import Path
+from typing import Sequence
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from fp_jax import sweep  # noqa: E402
+
+TASKS = ("semicircle", "straight_line")
+DEFAULT_GRID = ("actor_lr=1e-4,3e-4",)
+
+
+@dataclasses.dataclass(frozen=True)
+class SweepConfig:
+    """Typed settings of a sweep (CLI flags of the same names, '-' for '_')."""
+
+    task: str = "semicircle"
+    seeds: int = 2
+    seed: int = 0
+    grid: tuple[str, ...] = DEFAULT_GRID  # FIELD=v1,v2,... of fp_jax.ddpg.Hyper, one per axis
+    episodes: int = 2
+    n_steps: int = 10
+    updates_per_step: int = 16  # base value; a grid over updates_per_step overrides it
+    ve: float = 0.01  # extrusion speed, m/s
+    h_conv: float = 250.0  # convection coefficient, W/(m^2 K)
+    devices: int = 0  # first k devices; 0 = all devices of all processes
+    out: str = "runs"
+    name: str = "sweep"
+    coordinator_address: str | None = None  # multi-host; else JAX_COORDINATOR_ADDRESS
+    num_processes: int | None = None  # else JAX_NUM_PROCESSES
+    process_id: int | None = None  # else JAX_PROCESS_ID
+
+
+def parse(argv: Sequence[str] | None = None) -> tuple[SweepConfig, dict[str, list[float]]]:
+    """CLI -> (config, grid axes). Bad flags (a bad --grid included) exit with a message."""
+    d = SweepConfig()
+    p = argparse.ArgumentParser(prog="python -m experiments.sweep", description=__doc__.split("\n\n")[0])
+    p.add_argument("--task", choices=TASKS, default=d.task)
+    p.add_argument("--grid", action="append", metavar="FIELD=V1,V2,...",
+                   help=f"a sweep axis over a Hyper field (repeatable; default {' '.join(DEFAULT_GRID)}); "
+                        f"fields: {', '.join(sweep.hyper_fields())}")
+    for f in dataclasses.fields(d):
+        if f.name in ("task", "grid"):
+            continue
+        default = getattr(d, f.name)
+        typ = {"coordinator_address": str, "num_processes": int, "process_id": int}.get(f.name, type(default))
+        p.add_argument(f"--{f.name.replace('_', '-')}", type=typ, default=default)
+    ns = p.parse_args(argv)
+    values = {f.name: getattr(ns, f.name) for f in dataclasses.fields(d)}
+    values["grid"] = tuple(ns.grid) if ns.grid else DEFAULT_GRID
+    cfg = SweepConfig(**values)
+    for name in ("seeds", "episodes", "n_steps", "updates_per_step"):
+        if getattr(cfg, name) < 1:
+            p.error(f"--{name.replace('_', '-')} must be >= 1, got {getattr(cfg, name)}")
+    if cfg.devices < 0:
+        p.error(f"--devices must be >= 0 (0 = all), got {cfg.devices}")
+    try:
+        axes = sweep.parse_grid(cfg.grid)
+    except ValueError as e:
+        p.error(str(e))
+    return cfg, axes
+
+
+def summarize(rewards: np.ndarray) -> list[dict]:
+    """rewards (G, S, E) episode mean rewards -> per config: median over seeds of episode 1 and
+    of the last episode, median over seeds of last/first, and the seeds' spread (max - min) of
+    the last episode."""
+    first, last = rewards[:, :, 0], rewards[:, :, -1]
+    ratio = last / np.where(first == 0, np.nan, first)
+    return [
+        {"first": float(np.median(first[g])), "last": float(np.median(last[g])),
+         "gain_last_over_first": float(np.nanmedian(ratio[g])) if np.isfinite(ratio[g]).any() else float("nan"),
+         "spread_last": float(np.ptp(last[g]))}
+        for g in range(rewards.shape[0])
+    ]
+
+
+def table(configs: list[dict], rows: list[dict]) -> str:
+    names = [", ".join(f"{k}={v:g}" for k, v in c.items()) or "(base)" for c in configs]
+    w = max(6, *(len(n) for n in names))
+    lines = [f"{'config':<{w}}  {'ep1':>7}  {'last':>7}  {'last/ep1':>8}  {'spread':>7}"]
+    for n, r in zip(names, rows):
+        lines.append(f"{n:<{w}}  {r['first']:7.4f}  {r['last']:7.4f}  {r['gain_last_over_first']:8.3f}  {r['spread_last']:7.4f}")
+    return "\n".join(lines)
+
+
+def figure(path: Path, configs: list[dict], rewards: np.ndarray):
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, ax = plt.subplots(figsize=(5.5, 3.8))
+    ep = np.arange(1, rewards.shape[2] + 1)
+    for g, c in enumerate(configs):
+        label = ", ".join(f"{k}={v:g}" for k, v in c.items()) or "base"
+        (line,) = ax.plot(ep, np.median(rewards[g], 0), "o-", label=label)
+        ax.fill_between(ep, rewards[g].min(0), rewards[g].max(0), color=line.get_color(), alpha=0.2)
+    ax.set_xticks(ep)
+    ax.set_xlabel("episode")
+    ax.set_ylabel("average episode reward (Eq. 12)")
+    ax.set_title("median over seeds, band min-max", fontsize=9)
+    ax.legend(fontsize=7)
+    fig.tight_layout()
+    fig.savefig(path, dpi=120)
+    plt.close(fig)
+
+
+def main(argv: Sequence[str] | None = None) -> dict:
+    cfg, axes = parse(argv)
+    # Multi-host first: jax.distributed.initialize must run before any JAX computation.
+    sweep.initialize_distributed(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
+    import jax
+
+    from fp_jax import ddpg, filament, train
+    from fp_jax.env import semicircle_env, straight_line_env
+    from fp_jax.jax_setup import enable_compilation_cache
+
+    enable_compilation_cache()
+    lead = jax.process_index() == 0
+    say = print if lead else (lambda *a, **k: None)
+
+    env = {"semicircle": semicircle_env, "straight_line": straight_line_env}[cfg.task](n_steps=cfg.n_steps, ve=cfg.ve)
+    params = env.make_params(filament.PLA(extrusion_speed=cfg.ve, h_conv=cfg.h_conv))
+    base = ddpg.Hyper(updates_per_step=cfg.updates_per_step)
+    hypers, configs = sweep.grid(base, **axes)
+    max_upd = int(np.max(np.asarray(hypers.updates_per_step)))
+    tcfg = train.TrainConfig(n_episodes=cfg.episodes, max_updates_per_step=max(1, max_upd))
+    train_fn = train.make_train(tcfg, env)
+    keys = sweep.seed_keys(cfg.seed, cfg.seeds)
+    flat_h, flat_k = sweep.expand(hypers, keys)
+    G, S, E, L = len(configs), cfg.seeds, cfg.episodes, env.episode_length
+
+    runner = sweep.Sweep(train_fn, cfg.devices or None)
+    args, n = runner.place(flat_k, flat_h, params)
+    say(f"[sweep] {cfg.task}: {G} configs x {S} seeds = {n} trainings (padded to {runner.padded_length(n)}) "
+        f"x {E} episodes x {L} moves on {runner.n_devices} device(s) ({runner.devices[0].platform}), "
+        f"{jax.process_count()} process(es); compiling...", flush=True)
+    t0 = time.perf_counter()
+    compiled = runner.compile(args)
+    compile_s = time.perf_counter() - t0
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(runner.execute(args, compiled))
+    run_s = time.perf_counter() - t0
+    metrics = runner.gather(out, n)
+    rewards = sweep.unflatten(metrics, G, S)["reward_mean"]  # (G, S, E)
+    rows = summarize(rewards)
+    thr = {"trainings_per_s": n / run_s, "env_steps_per_s": n * E * L / run_s,
+           "trainings_per_s_per_device": n / run_s / runner.n_devices}
+    say(table(configs, rows))
+    say(f"[sweep] compile {compile_s:.1f} s; run {run_s:.1f} s on {runner.n_devices} device(s): "
+        f"{thr['trainings_per_s']:.3g} trainings/s ({thr['trainings_per_s_per_device']:.3g} per device), "
+        f"{thr['env_steps_per_s']:.3g} env steps/s", flush=True)
+    summary = {
+        "config": dataclasses.asdict(cfg),
+        "axes": axes,
+        "configs": configs,
+        "summary": [dict(config=c, **r) for c, r in zip(configs, rows)],
+        "episode_reward_mean": rewards.tolist(),  # (configs, seeds, episodes)
+        "n_updates": sweep.unflatten(metrics, G, S)["n_updates"].tolist(),
+        "n_devices": runner.n_devices,
+        "devices": [str(d) for d in runner.devices],
+        "process_count": jax.process_count(),
+        "padded_length": runner.padded_length(n),
+        "compile_s": compile_s,
+        "run_s": run_s,
+        "throughput": thr,
+    }
+    if lead:
+        folder = Path(cfg.out) / cfg.name
+        folder.mkdir(parents=True, exist_ok=True)
+        (folder / "metrics.json").write_text(json.dumps(summary, indent=2))
+        figure(folder / "reward_curves.png", configs, rewards)
+        say(f"[sweep] wrote {folder}/metrics.json and reward_curves.png")
+    return summary
+
+
+if __name__ == "__main__":
+    main()
