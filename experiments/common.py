@@ -21,62 +21,112 @@ from fp_jax.jax_setup import enable_compilation_cache  # noqa: E402
 
 @dataclasses.dataclass
 class ExperimentConfig:
-    """Typed settings of one experiment (CLI flags of the same names)."""
+    """Typed settings of one experiment (CLI flags of the same names).
+
+    Plant: the defaults print with a weak part-cooling fan (h_conv 150 W/(m^2 K)), where the
+    feedforward print visibly sags once released (benchmarks/README.md, "Headroom"); with the
+    strong fan (250) the feedforward print is already within ~0.5 mm and there is nothing to
+    learn. DDPG: fp_jax.ddpg.Hyper's defaults (tuned on these plants, see its docstring).
+    """
 
     name: str = "semicircle"
     seeds: int = 2
     seed: int = 0
     episodes: int = 10
     n_steps: int = 10
-    ve: float = 0.01  # m/s
-    h_conv: float = 250.0  # W/(m^2 K)
+    ve: float = 0.013  # m/s, print = extrusion speed
+    h_conv: float = 150.0  # W/(m^2 K)
+    correction_m: float = 0.003  # largest target correction per axis, m
+    final_weight: float = 10.0  # weight of the settled last step's reward
+    actor_lr: float = ddpg.Hyper.actor_lr
+    critic_lr: float = ddpg.Hyper.critic_lr
+    gamma: float = ddpg.Hyper.gamma
+    sigma: float = ddpg.Hyper.sigma
+    sigma_decay: float = ddpg.Hyper.sigma_decay
+    actor_l2: float = ddpg.Hyper.actor_l2
+    twin: float = ddpg.Hyper.twin
     updates_per_step: int = 16
     out: str = "runs"
 
+    def hyper(self) -> ddpg.Hyper:
+        return ddpg.Hyper(
+            actor_lr=self.actor_lr, critic_lr=self.critic_lr, gamma=self.gamma, sigma=self.sigma,
+            sigma_decay=self.sigma_decay, actor_l2=self.actor_l2, twin=self.twin,
+            updates_per_step=self.updates_per_step,
+        )
 
-def parse(defaults: ExperimentConfig) -> ExperimentConfig:
+
+def parse(defaults: ExperimentConfig, argv=None) -> ExperimentConfig:
     p = argparse.ArgumentParser(description=f"fp_jax experiment: {defaults.name}")
     for f in dataclasses.fields(defaults):
         p.add_argument(f"--{f.name.replace('_', '-')}", type=type(getattr(defaults, f.name)), default=getattr(defaults, f.name))
-    ns = p.parse_args()
+    ns = p.parse_args(argv)
     cfg = ExperimentConfig(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(defaults)})
     if cfg.seeds < 1 or cfg.episodes < 1:
         p.error("--seeds and --episodes must be >= 1")
     return cfg
 
 
+def feedforward_episode(env, params):
+    """The noise-free feedforward print (a_t = a_r,t, Eq. 10): (corr (L,), final env state)."""
+
+    def body(s, _):
+        s2 = env.step(s, env.feedforward(s))
+        return s2, s2.info["corr"]
+
+    s, corr = jax.lax.scan(body, env.reset(jax.random.PRNGKey(0), params), None, length=env.episode_length)
+    return corr, s
+
+
 def run(cfg: ExperimentConfig, make_env) -> dict:
     enable_compilation_cache()
     out = Path(cfg.out) / cfg.name
     out.mkdir(parents=True, exist_ok=True)
-    env = make_env(n_steps=cfg.n_steps, ve=cfg.ve)
+    env = make_env(n_steps=cfg.n_steps, ve=cfg.ve, correction_m=cfg.correction_m, final_weight=cfg.final_weight)
     from fp_jax import filament
 
     params = env.make_params(filament.PLA(extrusion_speed=cfg.ve, h_conv=cfg.h_conv))
     tcfg = train.TrainConfig(n_episodes=cfg.episodes, max_updates_per_step=cfg.updates_per_step)
-    hyper = ddpg.Hyper(updates_per_step=cfg.updates_per_step)
+    hyper = cfg.hyper()
     train_fn = train.make_train(tcfg, env)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
-    batched = jax.jit(jax.vmap(train_fn, in_axes=(0, None, None)))
+
+    def train_and_evaluate(key):
+        ts, m = train_fn(key, hyper, params)
+        return m, _greedy_corr(env, ts.ddpg, params, key)
+
+    batched = jax.jit(jax.vmap(train_and_evaluate))
     print(f"[{cfg.name}] {cfg.seeds} seeds x {cfg.episodes} episodes x {cfg.n_steps} moves, "
-          f"N={env.sim_config.n_segments} segments, {env.sim_config.substeps} substeps/move; compiling...", flush=True)
+          f"ve {1e3 * cfg.ve:g} mm/s, h {cfg.h_conv:g} W/m2K, N={env.sim_config.n_segments} segments, "
+          f"{env.sim_config.substeps} substeps/move on {jax.devices()[0].platform}; compiling...", flush=True)
     t0 = time.time()
-    _, metrics = batched(keys, hyper, params)
-    metrics = jax.device_get(metrics)
+    metrics, greedy_corr = batched(keys)
+    ff_corr, _ = jax.jit(feedforward_episode, static_argnums=0)(env, params)
+    metrics, greedy_corr, ff_corr = jax.device_get((metrics, greedy_corr, ff_corr))
     wall = time.time() - t0
-    rewards = np.asarray(metrics["reward_mean"])  # (seeds, episodes)
+    rewards = np.asarray(metrics["corr_mean"])  # (seeds, episodes): the paper's average episode reward
+    finals = np.asarray(metrics["corr_final"])
     for e in range(cfg.episodes):
         r = rewards[:, e]
-        print(f"[{cfg.name}] episode {e + 1:2d}: mean reward {np.median(r):.4f} (median over seeds; min {r.min():.4f}, max {r.max():.4f})")
+        print(f"[{cfg.name}] episode {e + 1:2d}: average episode reward {np.median(r):.4f} (median over seeds; "
+              f"min {r.min():.4f}, max {r.max():.4f}); settled final-step reward {np.median(finals[:, e]):.4f}")
     gain = float(np.median(rewards[:, -1] / rewards[:, 0]) - 1.0)
+    g_mean = np.asarray(greedy_corr).mean(-1)
+    g_final = np.asarray(greedy_corr)[:, -1]
+    ff_mean, ff_final = float(np.mean(ff_corr)), float(ff_corr[-1])
     info = metrics["final_info"]
     summary = {
         "config": dataclasses.asdict(cfg),
         "wall_s_including_compile": wall,
         "device": str(jax.devices()[0]),
         "episode_reward_mean": rewards.tolist(),
+        "episode_final_reward": finals.tolist(),
         "median_gain_last_vs_first": gain,
-        "clipped_fraction": float(np.mean(np.asarray(metrics["final_info"]["clipped"]))),
+        "feedforward_noise_free": {"reward_mean": ff_mean, "final_reward": ff_final},
+        "learned_policy_noise_free": {"reward_mean": g_mean.tolist(), "final_reward": g_final.tolist()},
+        "median_gain_learned_vs_feedforward": float(np.median(g_mean) / ff_mean - 1.0),
+        "diverged_fraction": float(np.mean(np.asarray(metrics["diverged"]))),
+        "clipped_fraction": float(np.mean(np.asarray(info["clipped"]))),
         "overflow_max": int(np.max(info["overflow"])),
         "dt_exceeded_any": bool(np.any(info["dt_exceeded"])),
         "max_gap_m": float(np.max(info["max_gap"])),
@@ -85,9 +135,23 @@ def run(cfg: ExperimentConfig, make_env) -> dict:
     np.savez(out / "trajectories.npz", actions=metrics["actions"], feedforward=metrics["feedforward"],
              nodes=info["nodes"], mask=info["mask"], radius=info["radius"], rewards=metrics["rewards"])
     figures(out, cfg, env, params, metrics, rewards)
-    print(f"[{cfg.name}] last/first episode reward: {1 + gain:.3f}x (median over seeds); "
-          f"wall {wall:.0f} s including compile; wrote {out}/metrics.json and figures", flush=True)
+    print(f"[{cfg.name}] average episode reward, episode {cfg.episodes} vs 1: {1 + gain:.3f}x (median over seeds; "
+          f"training episodes, with exploration noise)", flush=True)
+    print(f"[{cfg.name}] noise-free: feedforward {ff_mean:.4f} (settled final step {ff_final:.4f}); learned policy "
+          f"{np.median(g_mean):.4f} (final {np.median(g_final):.4f}), {summary['median_gain_learned_vs_feedforward']:+.1%} "
+          f"median over seeds; diverged prints {summary['diverged_fraction']:.0%}", flush=True)
+    print(f"[{cfg.name}] wall {wall:.0f} s including compile; wrote {out}/metrics.json and figures", flush=True)
     return summary
+
+
+def _greedy_corr(env, ddpg_state, params, key):
+    """Per-step Eq. 12 (unweighted) of the noise-free learned policy's print, (L,)."""
+
+    def body(s, _):
+        s2 = env.step(s, ddpg.policy_action(ddpg_state, s.obs, env.feedforward(s)))
+        return s2, s2.info["corr"]
+
+    return jax.lax.scan(body, env.reset(key, params), None, length=env.episode_length)[1]
 
 
 def figures(out: Path, cfg, env, params, metrics, rewards):

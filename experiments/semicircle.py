@@ -1,6 +1,6 @@
 """The paper's semicircle task (Sec. IV, Fig. 6/8) on the simulated rig.
 
-    python -m experiments.semicircle [--seeds 8] [--episodes 10]
+    python -m experiments.semicircle [--seeds 8] [--episodes 10] [--ve 0.013] [--h-conv 150] (--help for all)
 """
 
 from experiments.common import ExperimentConfig, parse, run

@@ -7,4 +7,4 @@ from experiments.common import ExperimentConfig, parse, run
 from fp_jax.env import straight_line_env
 
 if __name__ == "__main__":
-    run(parse(ExperimentConfig(name="straight_line")), straight_line_env)
+    run(parse(ExperimentConfig(name="straight_line", ve=0.010)), straight_line_env)

@@ -42,30 +42,36 @@ class Hyper:
       a 10 x 10-step run with 16 updates per step, so they would mostly reflect the untrained
       critic; 0.01 follows the critic within ~100 updates (~6 env steps). 0.05 was clearly
       worse on the toy env (targets chase an overfitting critic);
-    - critic lr 3e-3 (3x): the critic must fit within a few hundred updates; the actor keeps
-      the paper's 1e-4, larger actor rates let it run off along a still-wrong critic;
+    - critic lr 3e-3 (3x): the critic must fit within a few hundred updates;
     - gamma 0.9: horizon ~10 steps = one episode; 0.99 was equal or worse on the toy env;
-    - theta 0.15 kept (dt 1 = one env step); sigma 0.1 (half the paper's), in units of the
-      correction range: the stationary std 0.1 / sqrt(0.3) = 0.18 of the range already spans
-      the sag to be learnt, and with 0.2 the noise alone cost ~0.2 of the toy env's training
-      reward (greedy rewards were similar).
-    Measured on tests/toy_env.py (leaning line with height-dependent sag, 10 steps, 64-64 nets,
+    - theta 0.15 kept (dt 1 = one env step); sigma in units of the correction range.
+    On the toy env, actor lr 1e-4 and sigma 0.1 without the options below did best; on the
+    real env they did not (next paragraph), hence actor lr 3e-4, sigma 0.2 with decay.
+    Tuned on the real env (benchmarks/README.md, "DDPG sweep"; H100, 4 seeds per config, 32
+    configs per task): plain DDPG made both tasks *worse* over 10 episodes (the actor follows an
+    overfitted critic off the feedforward plan, and 12-30% of exploratory prints diverged).
+    actor_l2 1 (pull towards the feedforward) with sigma_decay 0.7 was the only combination
+    that improved the average episode reward on both tasks (straight line +20%, semicircle
+    +13% median episode 10 vs 1, with sigma 0.2, actor lr 3e-4); twin critics did not help
+    consistently, so they stay off. Much of that gain is the shrinking exploration noise:
+    episode 10 ends near the noise-free feedforward print (see the experiments' notes).
+    Earlier, on tests/toy_env.py (leaning line with height-dependent sag, 10 steps, 64-64 nets,
     batch 16, 8 seeds, 2-core CPU): greedy reward 0.36 (feedforward) -> median 0.97 after 10
     episodes; training-episode reward (with noise) 0.32 -> ~0.8-0.9.
     """
 
-    actor_lr: float = 1e-4
+    actor_lr: float = 3e-4
     critic_lr: float = 3e-3
     tau: float = 0.01
     gamma: float = 0.9
-    sigma: float = 0.1
+    sigma: float = 0.2
     theta: float = 0.15
     noise_dt: float = 1.0
     updates_per_step: int = 16  # used up to TrainConfig.max_updates_per_step (static)
-    # Beyond the paper (all off at these defaults = plain DDPG):
-    actor_l2: float = 0.0  # actor loss += actor_l2 * mean |mu(s)|^2: keeps mu near the feedforward
+    # Beyond the paper (actor_l2 = 0, twin = 0, sigma_decay = 1 is plain DDPG):
+    actor_l2: float = 1.0  # actor loss += actor_l2 * mean |mu(s)|^2: keeps mu near the feedforward
     twin: float = 0.0  # 1 = TD3's clipped double Q: targets use min(Q1', Q2'), both critics fit
-    sigma_decay: float = 1.0  # OU sigma of episode e (0-based) is sigma * sigma_decay**e
+    sigma_decay: float = 0.7  # OU sigma of episode e (0-based) is sigma * sigma_decay**e
 
 
 @dataclasses.dataclass(frozen=True)

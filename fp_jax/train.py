@@ -155,9 +155,10 @@ def make_train_step(config: TrainConfig, env, hyper: Hyper):
     return train_step
 
 
-def _greedy_episode(env, ddpg_state: DDPGState, env_state):
-    """Noise-free rollout of the current policy; returns (rewards (L,), actions (L, act_dim),
-    final env state)."""
+def greedy_episode(env, ddpg_state: DDPGState, env_state):
+    """Noise-free rollout of the policy a = a_r,t + scale * mu(s_bar) (no learning); returns
+    (rewards (L,), actions (L, act_dim), final env state). With a freshly initialised actor
+    (mu ~ 0) this is the feedforward print."""
 
     def body(s, _):
         a = policy_action(ddpg_state, s.obs, env.feedforward(s))
@@ -245,7 +246,7 @@ def make_train(config: TrainConfig, env):
             if config.record_final_info:
                 out["final_info"] = ts.env_state.info
             if config.eval_greedy:
-                rewards, actions, _ = _greedy_episode(env, ts.ddpg, env.reset(k_eval, env_params))
+                rewards, actions, _ = greedy_episode(env, ts.ddpg, env.reset(k_eval, env_params))
                 out.update(eval_reward_mean=jnp.mean(rewards), eval_rewards=rewards, eval_actions=actions)
             return ts, out
 

@@ -132,7 +132,7 @@ def test_actor_gradient_direction_on_quadratic_critic(state):
 
     # and repeated DDPG updates drive mu(s) to argmax_c Q = c_star
     batch = _batch(jax.random.PRNGKey(5))
-    hyper = ddpg.Hyper(actor_lr=1e-2)
+    hyper = ddpg.Hyper(actor_lr=1e-2, actor_l2=0.0)  # plain DDPG: no pull towards c = 0
     fit = jax.jit(lambda s: jax.lax.scan(lambda s, _: (ddpg.update(s, batch, hyper)[0], None), s, None, length=300)[0])
     s2 = fit(s)
     np.testing.assert_allclose(ddpg.act_normalised(s2, batch.obs), jnp.broadcast_to(jnp.asarray(C_STAR), (64, 3)), atol=0.03)

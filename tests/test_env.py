@@ -27,7 +27,7 @@ def rollout(small):
 
         def body(s, c):
             s2 = e.step(s, e.feedforward(s) + c)
-            return s2, (s2.obs, s2.reward, s2.done, s2.info["clipped"])
+            return s2, (s2.obs, s2.reward, s2.done, s2.info["clipped"], s2.info["corr"], s2.info["diverged"])
 
         return jax.lax.scan(body, s, corrections)
 
@@ -36,14 +36,17 @@ def rollout(small):
 
 def test_shapes_and_feedforward_episode(small, rollout):
     e, params = small
-    s, (obs, rew, done, clipped) = rollout(params, jnp.zeros((3, 3)))
+    s, (obs, rew, done, clipped, corr, diverged) = rollout(params, jnp.zeros((3, 3)))
     chex.assert_shape(obs, (3, e.obs_dim))
     chex.assert_type(obs, jnp.float32)
     chex.assert_shape(rew, (3,))
     assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(rew)).all()
     assert list(np.asarray(done)) == [False, False, True]
     assert not np.asarray(clipped).any()
-    assert (np.asarray(rew) > 0.2).all() and (np.asarray(rew) <= 1.0).all()
+    corr = np.asarray(corr)
+    assert (corr > 0.2).all() and (corr <= 1.0).all() and not np.asarray(diverged).any()
+    # in-print steps are rewarded with Eq. 12 itself, the settled last step final_weight times it
+    np.testing.assert_allclose(np.asarray(rew), corr * np.array([1.0, 1.0, e.final_weight]), rtol=1e-6)
     assert int(s.strand.overflow) == 0 and not bool(s.strand.dt_exceeded)
     assert float(s.strand.max_gap) < 0.01 * e.segment_length
     # the strand reached the top of the curve and the observation's reference half is set
@@ -54,7 +57,7 @@ def test_shapes_and_feedforward_episode(small, rollout):
 def test_clipping_is_reported_and_nan_is_refused(small, rollout):
     e, params = small
     big = jnp.array([[0.5, 0.0, 0.0], [0.0, 0.0, 1.0], [jnp.nan, 0.0, 0.0]])
-    s, (obs, rew, done, clipped) = rollout(params, big)
+    s, (obs, rew, done, clipped, corr, diverged) = rollout(params, big)
     c = np.asarray(clipped)
     assert c[0, 0] and c[1, 2] and c[2, 0]
     assert np.isfinite(np.asarray(obs)).all() and np.isfinite(np.asarray(rew)).all()
@@ -65,3 +68,13 @@ def test_bad_config_is_refused():
         env_lib.PrintEnv(curve=curves.leaning_line(), ve=0.018, v_max_frac=1.5)
     with pytest.raises(ValueError, match="n_steps"):
         env_lib.PrintEnv(curve=curves.leaning_line(), n_steps=1)
+
+
+def test_diverged_strand_is_flagged_not_leaked(small, rollout):
+    # a NaN material parameter makes the simulated strand non-finite: the env must say so and
+    # hand the learner finite observations and a zero (failed-print) reward, never NaN
+    e, params = small
+    bad = params.replace(pla=params.pla.replace(h_conv=jnp.float32(jnp.nan)))
+    s, (obs, rew, done, clipped, corr, diverged) = rollout(bad, jnp.zeros((3, 3)))
+    assert np.asarray(diverged).all()
+    assert np.isfinite(np.asarray(obs)).all() and np.array_equal(np.asarray(rew), np.zeros(3))
