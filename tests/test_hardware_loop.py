@@ -13,7 +13,14 @@ import pytest
 from fp_jax import curves, ddpg, filament, noise, train
 from fp_jax import env as env_lib
 from fp_jax.camera import reprojection_error_px
-from fp_jax.hardware import CameraError, Limits, UnsafeCommand, check_move, loop
+from fp_jax.hardware import (
+    CameraError,
+    Limits,
+    SerialTimeout,
+    UnsafeCommand,
+    check_move,
+    loop,
+)
 from fp_jax.hardware.sim_rig import SimRig, rig_pla
 
 SEED = 0
@@ -248,3 +255,22 @@ def test_bad_settings_refused(env, train_plant, base_config):
     rig.close()
     # the default rig plant is not the training plant
     assert float(rig_pla(env.ve).h_conv) != float(train_plant.h_conv)
+
+
+def test_serial_timeout_stops_rig_and_says_what_failed(env, train_plant, base_config):
+    rig = SimRig(env.sim_config, train_plant)
+    real_move = rig.arm.move_to
+
+    def move_to(x, z, v):  # the firmware goes silent on the second printing move
+        if rig.ve_m_s > 0 and sum(m[3] for m in rig.moves) == 1:
+            raise SerialTimeout("no 'ok' for 'G1 ...' within 2 s")
+        real_move(x, z, v)
+
+    rig.arm.move_to = move_to
+    cfg = _cfg(base_config, "serial")
+    with pytest.raises(loop.LoopFailure, match="SerialTimeout: no 'ok'") as err:
+        loop.run(rig, cfg, env=env, log=lambda s: None)
+    assert "episode 1, step 2" in str(err.value) and err.value.checkpoint_step == 0
+    assert rig.stopped and rig.ve_m_s == 0.0 and rig.set_point_c == 0.0
+    assert loop.checkpoint.all_steps(cfg.checkpoint_path) == [0]
+    rig.close()

@@ -10,7 +10,8 @@ the bed is cleared automatically between episodes instead of asking the operator
 `wait(seconds)` (cooling time; default `time.sleep`).
 
 Same numbers as simulation: the agent's functions are those of `fp_jax.train` (`explore`, the
-Eq. 9 behaviour policy, and `make_learn`, the k DDPG updates of `train_step`), the observation
+Eq. 9 behaviour policy with `episode_hyper`'s noise schedule, and `make_learn`, the k DDPG
+updates of `train_step`), the observation
 is concat(s, ref_state[t]) / H as in `fp_jax.env`, references and reference images come from
 `env.make_params(camera=<calibrated camera>)`, the reward is `fp_jax.reward.correlation_reward`
 of the Canny edge image, and the random keys are split exactly as in `train.make_train` (so a
@@ -441,6 +442,7 @@ def _episode(rig, env, config, params, limits, learn, d, ls, e, wait, prompt, pr
     Keeps progress["where"] up to date for failure messages."""
     L = env.n_steps
     hyper = config.hyper
+    explore_hyper = train.episode_hyper(hyper, ls.episode)  # OU sigma decay, as in train_step
     key, _k_reset, k_steps, _k_eval = jax.random.split(ls.key, 4)  # as in train.make_train
     step_keys = jax.random.split(k_steps, L)
     ou = noise.init((env.act_dim,))
@@ -471,7 +473,7 @@ def _episode(rig, env, config, params, limits, learn, d, ls, e, wait, prompt, pr
         progress["where"] = where
         k_noise, k_learn = jax.random.split(step_keys[t])
         ff = params.feedforward[t]
-        action, c, ou = _explore(d, ou, k_noise, obs, ff, hyper)
+        action, c, ou = _explore(d, ou, k_noise, obs, ff, explore_hyper)
         a_host = np.asarray(action)
         if not np.all(np.isfinite(a_host)):
             raise UnsafeCommand(
