@@ -33,6 +33,8 @@ def parse(argv=None) -> argparse.Namespace:
     p.add_argument("--baud", type=int, default=250000, help="gcode rig: baud rate")
     p.add_argument("--camera", help="gcode rig: OpenCV camera index or URL")
     p.add_argument("--crop", default="0,0,200,200", help="gcode rig: camera crop u0,v0,width,height (pixels)")
+    p.add_argument("--calibration-points", default=None,
+                   help="nozzle positions for the camera calibration, metres: 'x,z;x,z;x,z[;...]' (>= 3)")
     p.add_argument("--name", default=None, help="run name (default hardware_<rig>)")
     p.add_argument("--out", default="runs")
     p.add_argument("--episodes", type=int, default=10)
@@ -56,6 +58,11 @@ def parse(argv=None) -> argparse.Namespace:
 
 
 def make_config(ns: argparse.Namespace) -> loop.LoopConfig:
+    kw = {}
+    if ns.calibration_points:
+        kw["calibration_points"] = tuple(
+            tuple(float(c) for c in pt.split(",")) for pt in ns.calibration_points.split(";") if pt.strip()
+        )
     return loop.LoopConfig(
         name=ns.name or f"hardware_{ns.rig}",
         episodes=ns.episodes,
@@ -72,6 +79,7 @@ def make_config(ns: argparse.Namespace) -> loop.LoopConfig:
         temp_c=ns.temp,
         operator_prompt=True if ns.prompt else None,
         settle_s=ns.settle_s,
+        **kw,
     )
 
 
@@ -97,7 +105,11 @@ def open_rig(ns: argparse.Namespace, env):
 def main(argv=None) -> int:
     ns = parse(argv)
     enable_compilation_cache()
-    config = make_config(ns)
+    try:
+        config = make_config(ns)
+    except ValueError as e:
+        print(f"bad settings: {e}", file=sys.stderr)
+        return 2
     env = loop.make_env(config)
     try:
         rig = open_rig(ns, env)
