@@ -90,6 +90,8 @@ class LoopConfig:
     operator_prompt: True: ask the operator to clear the bed before each episode; False: call
       the rig's `clear_bed()`; None: prompt unless the rig has `clear_bed()`.
     keep_checkpoints: newest checkpoints kept.
+    figures: write reward_curve.png and episodes.png at the end.
+    vision: the OpenCV camera path's settings (crop size, Canny thresholds, nozzle mask).
     """
 
     name: str = "hardware"
