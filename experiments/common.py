@@ -7,6 +7,7 @@ import argparse
 import dataclasses
 import json
 import os
+import shutil
 import time
 from pathlib import Path
 
@@ -93,14 +94,14 @@ def run(cfg: ExperimentConfig, make_env) -> dict:
 
     def train_and_evaluate(key):
         ts, m = train_fn(key, hyper, params)
-        return m, _greedy_corr(env, ts.ddpg, params, key)
+        return m, _greedy_corr(env, ts.ddpg, params, key), ts.ddpg
 
     batched = jax.jit(jax.vmap(train_and_evaluate))
     print(f"[{cfg.name}] {cfg.seeds} seeds x {cfg.episodes} episodes x {cfg.n_steps} moves, "
           f"ve {1e3 * cfg.ve:g} mm/s, h {cfg.h_conv:g} W/m2K, N={env.sim_config.n_segments} segments, "
           f"{env.sim_config.substeps} substeps/move on {jax.devices()[0].platform}; compiling...", flush=True)
     t0 = time.time()
-    metrics, greedy_corr = batched(keys)
+    metrics, greedy_corr, policies = batched(keys)
     ff_corr, _ = jax.jit(feedforward_episode, static_argnums=0)(env, params)
     metrics, greedy_corr, ff_corr = jax.device_get((metrics, greedy_corr, ff_corr))
     wall = time.time() - t0
@@ -135,6 +136,11 @@ def run(cfg: ExperimentConfig, make_env) -> dict:
     np.savez(out / "trajectories.npz", actions=metrics["actions"], feedforward=metrics["feedforward"],
              nodes=info["nodes"], mask=info["mask"], radius=info["radius"], rewards=metrics["rewards"])
     figures(out, cfg, env, params, metrics, rewards)
+    # seed 0's trained policy, for `python -m experiments.hardware --load-policy runs/<name>/policy`
+    from fp_jax.hardware import loop
+
+    shutil.rmtree(out / "policy", ignore_errors=True)
+    loop.save_policy((out / "policy").resolve(), jax.tree_util.tree_map(lambda x: x[0], policies), {"experiment": cfg.name})
     print(f"[{cfg.name}] average episode reward, episode {cfg.episodes} vs 1: {1 + gain:.3f}x (median over seeds; "
           f"training episodes, with exploration noise)", flush=True)
     print(f"[{cfg.name}] noise-free: feedforward {ff_mean:.4f} (settled final step {ff_final:.4f}); learned policy "
