@@ -18,6 +18,10 @@ fp_jax is timed as compile (lower + compile of the jitted vmapped train) and run
 call); "per seed" = run / V. SB3 is timed per seed (its own process state), including the first
 call's jit compiles of the rasteriser (reported separately as the env's first reset/step).
 SB3 and torch are imported only inside the SB3 part: the fp_jax part runs without them.
+Rewards are the env's training reward (PrintEnv's, incl. its weighting of the settled last
+step), mean per step of an episode, median over seeds. Episodes whose strand simulation blew up
+(`info["diverged"]` at the episode's end; fp_jax: the same flag of PrintEnv, or a non-finite
+strand) are counted.
 
     python -m benchmarks.train_bench [--episodes 10] [--seeds 1] [--sb3-seeds 1]
         [--skip-fp-jax] [--skip-sb3] [--out runs/bench/train.json]
@@ -69,8 +73,14 @@ def bench_fp_jax(env, params, episodes: int, n_seeds: int, seed: int = 0) -> dic
     _, metrics = compiled(keys, hyper, params)
     metrics = jax.device_get(metrics)
     t_run = time.perf_counter() - t0
+    fin = metrics["final_info"]  # env info at each episode's end, leading axes (V, E)
+    nodes = np.asarray(fin["nodes"])
+    unstable = ~np.isfinite(nodes).reshape(*nodes.shape[:2], -1).all(-1)
+    if "diverged" in fin:
+        unstable |= np.asarray(fin["diverged"], bool)
     res = {
-        "backend": f"fp_jax-{jax.devices()[0].platform}", "seeds": n_seeds, "episodes": episodes,
+        "backend": f"fp_jax-{jax.devices()[0].platform}",
+        "unstable_episodes_per_seed": unstable.sum(1).tolist(), "seeds": n_seeds, "episodes": episodes,
         "compile_s": t_compile, "run_s": t_run, "wall_per_seed_s": t_run / n_seeds,
         "wall_per_seed_incl_compile_s": (t_run + t_compile) / n_seeds,
         "gradient_updates_per_seed": int(np.sum(metrics["n_updates"][0])),
@@ -85,6 +95,7 @@ def bench_fp_jax(env, params, episodes: int, n_seeds: int, seed: int = 0) -> dic
 
 # --- Stable-Baselines3 -----------------------------------------------------------------------
 def bench_sb3(env, params, episodes: int, seed: int) -> dict:
+    import gymnasium
     import stable_baselines3 as sb3
     import torch
     from stable_baselines3.common.monitor import Monitor
@@ -108,13 +119,27 @@ def bench_sb3(env, params, episodes: int, seed: int) -> dict:
         def _sample_action(self, learning_starts, action_noise=None, n_envs=1):
             return super()._sample_action(0, action_noise, n_envs)
 
+    class UnstableLog(gymnasium.Wrapper):
+        """Records, per finished episode, whether the strand simulation blew up."""
+
+        def __init__(self, e):
+            super().__init__(e)
+            self.unstable = []
+
+        def step(self, action):
+            out = self.env.step(action)
+            if out[2] or out[3]:
+                self.unstable.append(bool(out[4]["diverged"]))
+            return out
+
     t0 = time.perf_counter()
-    genv = Monitor(PrintGymEnv(env, backend="c", action_mode="correction", params=params))
+    log = UnstableLog(PrintGymEnv(env, backend="c", action_mode="correction", params=params))
+    genv = Monitor(log)
     genv.reset(seed=seed)
     genv.step(np.zeros(3, np.float32))  # first calls jit-compile PrintEnv's reset / clip / observation
     t_env_first = time.perf_counter() - t0
     genv.reset(seed=seed)
-    genv.episode_returns, genv.episode_lengths = [], []
+    genv.episode_returns, genv.episode_lengths, log.unstable = [], [], []
 
     noise = OrnsteinUhlenbeckActionNoise(
         mean=np.zeros(3), sigma=hyper.sigma * np.sqrt((2.0 - hyper.theta) / 2.0) * np.ones(3),
@@ -147,6 +172,7 @@ def bench_sb3(env, params, episodes: int, seed: int) -> dict:
         "backend": "sb3-ddpg-torch-cpu+c-mujoco", "seeds": 1, "seed": seed, "episodes": episodes,
         "run_s": t_run, "wall_per_seed_s": t_run, "env_first_calls_s": t_env_first,
         "gradient_updates_per_seed": int(model._n_updates), "torch_threads": torch.get_num_threads(),
+        "unstable_episodes_per_seed": [int(np.sum(log.unstable))], "unstable_episodes": log.unstable,
         "versions": {"stable_baselines3": sb3.__version__, "torch": torch.__version__},
         **summary(returns[None]),
     }
@@ -156,13 +182,13 @@ def bench_sb3(env, params, episodes: int, seed: int) -> dict:
 
 
 def table(results: list[dict]) -> str:
-    rows = ["| learner | seeds | wall/seed (s) | compile (s) | updates/seed | reward ep 1 | reward last | best ep |",
-            "|---|---|---|---|---|---|---|---|"]
+    head = "| learner | seeds | wall/seed (s) | compile (s) | updates/seed | reward ep 1 | reward last | best ep"
+    rows = [head + " | unstable episodes/seed |", "|---|---|---|---|---|---|---|---|---|"]
     for r in results:
         comp = f"{r['compile_s']:.0f}" if "compile_s" in r else "-"
         rows.append(f"| {r['backend']} | {r['seeds']} | {r['wall_per_seed_s']:.2f} | {comp} "
                     f"| {r['gradient_updates_per_seed']} | {r['first_median']:.3f} | {r['last_median']:.3f} "
-                    f"| {r['best_median']:.3f} |")
+                    f"| {r['best_median']:.3f} | {max(r['unstable_episodes_per_seed'])} (max) |")
     return "\n".join(rows)
 
 

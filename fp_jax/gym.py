@@ -18,7 +18,9 @@ Actions (``action_mode``):
 
 Observation: Box (2H,) float32; both halves lie in [0, W / H] (state columns are 1-based, 0 =
 empty row), widened where this task's precomputed reference leaves the image. `info` holds the applied
-action, the clip flags (3,) and strand diagnostics. Host code: the env object is mutable, as
+action, the clip flags (3,), strand diagnostics and `diverged` (the simulation blew up: C
+MuJoCo's bad-state reset, or a non-finite MJX strand; as in PrintEnv the print then counts as
+failed, observation 0 and reward 0, and the episode goes on to its normal end). Host code: the env object is mutable, as
 Gymnasium envs are; the jitted functions take the (hashable) PrintEnv as a static argument, so
 envs of the same task share compiled programs.
 """
@@ -58,15 +60,20 @@ def _clip(env: PrintEnv, state, action):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _observe(env: PrintEnv, state, strand, t):
+def _observe(env: PrintEnv, state, strand, t, unstable):
     """The post-physics part of `PrintEnv.step` for a C strand copied into a FilamentState:
-    PrintEnv's observation and Eq. 12 value, and its training reward (the last, settled step
-    weighted by `params.final_weight` where the env has one). Returns (state, nodes, corr)."""
+    PrintEnv's observation and Eq. 12 value; a diverged strand (here: MuJoCo reset an unstable
+    state, or anything non-finite) counts as a failed print, observation 0 and reward 0, as
+    PrintEnv does with a NaN MJX strand; the last, settled step's reward is weighted by
+    `params.final_weight` where the env has one. Returns (state, nodes, corr, diverged)."""
     obs, corr, nodes, _ = env._observe(state.params, strand, t)
+    ok = ~unstable & jnp.all(jnp.isfinite(nodes)) & jnp.all(jnp.isfinite(obs)) & jnp.isfinite(corr)
+    obs = jnp.where(ok, obs, 0.0)
+    corr = jnp.where(ok, corr, 0.0)
     done = t == env.n_steps
     weight = getattr(state.params, "final_weight", None)
     reward = corr if weight is None else jnp.where(done, weight * corr, corr)
-    return state.replace(strand=strand, t=t, obs=obs, reward=reward, done=done), nodes, corr
+    return state.replace(strand=strand, t=t, obs=obs, reward=reward, done=done), nodes, corr, ~ok
 
 
 class PrintGymEnv(gymnasium.Env):
@@ -111,7 +118,8 @@ class PrintGymEnv(gymnasium.Env):
         else:
             self.action_space = gymnasium.spaces.Box(-1.0, 1.0, (env.act_dim,), dtype=np.float32)
         self._scale = np.asarray(env.action_scale, np.float32)
-        self._c = CFilament(env.sim_config, self.params.pla) if backend == "c" else None
+        self.c_strand = CFilament(env.sim_config, self.params.pla) if backend == "c" else None
+        """The C MuJoCo strand of backend "c" (None for "mjx"); read-only use."""
         self._state = None
 
     # --- helpers --------------------------------------------------------------------------
@@ -148,6 +156,7 @@ class PrintGymEnv(gymnasium.Env):
             "dt_exceeded": bool(strand.dt_exceeded),
             "max_gap_m": float(strand.max_gap),
             "nodes": np.asarray(filament.centre_line(self.params.sim, strand) if nodes is None else nodes),
+            "diverged": False,
         }
 
     # --- gymnasium API --------------------------------------------------------------------
@@ -155,8 +164,8 @@ class PrintGymEnv(gymnasium.Env):
         """A fresh print (deterministic plant: `seed` only seeds `self.np_random`)."""
         super().reset(seed=seed)
         self._state = _reset(self.env, jax.random.PRNGKey(0), self.params)
-        if self._c is not None:
-            self._c.reset(np.asarray(self.params.points[0], np.float64))
+        if self.c_strand is not None:
+            self.c_strand.reset(np.asarray(self.params.points[0], np.float64))
         return np.asarray(self._state.obs, np.float32), self._info()
 
     def step(self, action):
@@ -169,16 +178,19 @@ class PrintGymEnv(gymnasium.Env):
             info = self._state.info
             applied, clipped, nodes = info["action"], info["clipped"], info["nodes"]
             corr = info.get("corr", self._state.reward)
+            diverged = info.get("diverged", not np.all(np.isfinite(np.asarray(nodes))))
         else:
             applied, clipped = _clip(self.env, self._state, a)
             t = int(self._state.t)
-            self._c.step(np.asarray(applied, np.float64))
+            self.c_strand.step(np.asarray(applied, np.float64))
             if t == self.env.n_steps - 1:
-                self._c.settle(self.env.settle_s)
-            strand = self._c.to_filament_state(self._state.strand)
-            self._state, nodes, corr = _observe(self.env, self._state, strand, jnp.int32(t + 1))
+                self.c_strand.settle(self.env.settle_s)
+            strand = self.c_strand.to_filament_state(self._state.strand)
+            self._state, nodes, corr, diverged = _observe(
+                self.env, self._state, strand, jnp.int32(t + 1), jnp.bool_(self.c_strand.unstable))
         obs = np.asarray(self._state.obs, np.float32)
         terminated = bool(self._state.done)
         info = self._info(nodes, clipped, applied)
         info["corr"] = float(corr)
+        info["diverged"] = bool(diverged)
         return obs, float(self._state.reward), terminated, False, info

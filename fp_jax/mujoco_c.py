@@ -31,6 +31,9 @@ import numpy as np
 from fp_jax import filament
 from fp_jax.filament import PLA, SimConfig
 
+_BAD_STATE = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
+                                      mujoco.mjtWarning.mjWARN_BADQACC))
+
 
 @dataclasses.dataclass(frozen=True)
 class _Constants:
@@ -99,6 +102,10 @@ class CFilament:
     `hold_point` (2,) m, `n_active`, `path_since_emit` (m), `mass_pending`, `extruded_mass` (kg),
     `time` (s), `holding`, `overflow`, `max_gap` (m), `dt_exceeded`. `substeps_done` counts
     mj_step calls since construction (for benchmarks).
+
+    `unstable` (this print) / `instabilities` (since construction, substeps) record MuJoCo's
+    bad qpos / qvel / qacc warnings: C MuJoCo then resets mjData itself (qpos to qpos0), so the strand
+    is no longer physical; the MJX model goes to NaN on the same command in the cases seen.
     """
 
     def __init__(self, cfg: SimConfig | None = None, pla: PLA | None = None, start_xz=(0.0, 0.0)):
@@ -114,6 +121,7 @@ class CFilament:
         self._arm_hinge = self.model.dof_armature[2::3]
         self._armature0 = self.model.dof_armature.copy()
         self.substeps_done = 0
+        self.instabilities = 0
         self.reset(start_xz)
 
     # --- state ----------------------------------------------------------------------------
@@ -158,6 +166,7 @@ class CFilament:
         self.overflow = 0
         self.max_gap = 0.0
         self.dt_exceeded = False
+        self.unstable = False
 
     @property
     def qpos(self) -> np.ndarray:
@@ -308,6 +317,11 @@ class CFilament:
         m.opt.timestep = dt
         mujoco.mj_step(m, d)
         self.substeps_done += 1
+        for w in _BAD_STATE:
+            if d.warning[w].number:  # MuJoCo reset mjData: flag it, re-arm the warning
+                d.warning[w].number = 0
+                self.unstable = True
+                self.instabilities += 1
 
         if na > 1:
             a = q[:na, 2]

@@ -71,6 +71,7 @@ def test_backends_agree(episodes):
         assert abs(rc - rm) < 1e-3 * max(1.0, abs(rm))
         assert np.max(np.abs(ic["nodes"] - im["nodes"])) < 1e-4  # metres (see test_mujoco_c)
         assert ic["n_active"] == im["n_active"]
+        assert not ic["diverged"] and not im["diverged"]
         np.testing.assert_allclose(ic["action"], im["action"], atol=1e-7)
 
 
@@ -112,3 +113,19 @@ def test_errors(params):
         g.step(np.zeros(3))
     with pytest.raises(RuntimeError, match="ended"):
         g.step(np.zeros(3))
+
+
+def test_diverged_strand_counts_as_failed(params):
+    """C backend: when MuJoCo resets a blown-up state (forced here with absurd joint velocities),
+    the step reports `diverged`, observation 0 and reward 0, as PrintEnv does for a NaN strand."""
+    g = G.PrintGymEnv(TASK, backend="c", action_mode="correction", params=params)
+    g.reset()
+    _, r0, _, _, info0 = g.step(np.zeros(3))
+    assert not info0["diverged"] and r0 > 0.2
+    g.c_strand.data.qvel[:] = 1e30
+    obs, r, term, _, info = g.step(np.zeros(3))
+    assert info["diverged"] and g.c_strand.unstable
+    assert r == 0.0 and info["corr"] == 0.0 and not obs.any() and not term
+    assert g.observation_space.contains(obs)
+    g.reset()
+    assert not g.c_strand.unstable

@@ -133,3 +133,21 @@ def test_bad_input_raises():
         C.CFilament(F.SimConfig(n_segments=3), F.PLA(extrusion_speed=jnp.array([0.01, 0.02])))
     with pytest.raises(ValueError, match="n_segments"):
         C.CFilament(F.SimConfig(n_segments=1), PLA)
+
+
+def test_instability_is_flagged_and_cleared_by_reset():
+    """A blown-up state (here forced: absurd joint velocities) triggers MuJoCo's bad-state
+    warning and reset of mjData; CFilament flags it for this print and counts it, reset clears
+    the flag. (A real case: the semicircle env's N=46 strand, first move along the bed, second
+    move up, 787 substeps, blows up in both MJX (NaN) and C; see the integration report.)"""
+    c = C.CFilament(CFG, PLA)
+    c.step(CMDS[0])
+    assert not c.unstable and c.instabilities == 0
+    c.data.qvel[:] = 1e30
+    c.substep(c.nozzle, 1e-3, True, True)
+    assert c.unstable and c.instabilities == 1
+    assert np.all(np.isfinite(c.qpos))  # MuJoCo reset the state instead of propagating NaN
+    c.reset((0.0, 0.0))
+    assert not c.unstable and c.instabilities == 1
+    c.print_path(CMDS[:2])
+    assert not c.unstable and c.n_active == 4
