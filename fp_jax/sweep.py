@@ -190,6 +190,7 @@ class Sweep:
 
     train_fn: Callable
     devices: Any = None
+    barrier_timeout_s: float = 3600.0  # multi-host: longest wait for the slowest host's training
 
     def __post_init__(self):
         devs = _devices(self.devices)
@@ -266,6 +267,9 @@ class Sweep:
         if jax.process_count() > 1:
             from jax.experimental import multihost_utils
 
+            # Hosts finish training at different times; the CPU (gloo) collectives of the gather
+            # time out after 30 s, so first meet at the coordination service's barrier.
+            _barrier("fp_jax.sweep.gather", self.barrier_timeout_s)
             host = multihost_utils.process_allgather(metrics, tiled=True)
         else:
             host = jax.device_get(metrics)
@@ -274,6 +278,16 @@ class Sweep:
     def __call__(self, keys, hypers: Hyper, env_params) -> dict:
         args, n = self.place(keys, hypers, env_params)
         return self.gather(self.execute(args), n)
+
+
+def _barrier(name: str, timeout_s: float):
+    """All processes wait here (jax.distributed's coordination service, no device collective)."""
+    from jax._src import distributed  # the client JAX's own multi-process tests use for barriers
+
+    client = distributed.global_state.client
+    if client is None:
+        raise ValueError("several JAX processes but no jax.distributed client: call initialize_distributed() first")
+    client.wait_at_barrier(name, int(timeout_s * 1000))
 
 
 def run(train_fn: Callable, keys, hypers: Hyper, env_params, devices=None) -> dict:

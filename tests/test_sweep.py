@@ -219,8 +219,7 @@ def two_processes(tmp_path_factory):
         for p in procs:
             if p.poll() is None:
                 p.kill()
-    for p, log in zip(procs, logs):
-        assert p.returncode == 0, log[-4000:]
+    assert [p.returncode for p in procs] == [0, 0], "\n".join(f"--- process {i}:\n{log[-3000:]}" for i, log in enumerate(logs))
     return [dict(np.load(f"{out}.{i}.npz")) for i in range(2)]
 
 
