@@ -32,13 +32,14 @@ import itertools
 import math
 import numbers
 import os
-from collections.abc import Sequence as _SequenceABC
-from typing import Any, Callable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
+from typing import Any
 
 import jax
 import jax.numpy as jnp
 import numpy as np
-from jax.sharding import Mesh, NamedSharding, PartitionSpec as P
+from jax.sharding import Mesh, NamedSharding
+from jax.sharding import PartitionSpec as P
 
 from fp_jax.ddpg import Hyper
 
@@ -59,7 +60,7 @@ def _check_values(name: str, values) -> list:
     fields = hyper_fields()
     if name not in fields:
         raise ValueError(f"unknown Hyper field {name!r} in sweep grid; sweepable fields: {', '.join(fields)}")
-    if isinstance(values, (str, bytes)) or not isinstance(values, (_SequenceABC, np.ndarray)):
+    if isinstance(values, (str, bytes)) or not isinstance(values, (Sequence, np.ndarray)):
         raise ValueError(f"grid axis {name!r}: expected a sequence of numbers, got {values!r}")
     values = list(np.asarray(values).tolist()) if isinstance(values, np.ndarray) else list(values)
     if not values:
@@ -282,7 +283,8 @@ class Sweep:
 
 def _barrier(name: str, timeout_s: float):
     """All processes wait here (jax.distributed's coordination service, no device collective)."""
-    from jax._src import distributed  # the client JAX's own multi-process tests use for barriers
+    # the coordination-service client that JAX's own multi-process tests use for barriers
+    from jax._src import distributed
 
     client = distributed.global_state.client
     if client is None:

@@ -11,8 +11,8 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
-
 from _sweep_sharded_check import AXES, N_EPISODES, N_SEEDS, case
+
 from fp_jax import sweep
 from fp_jax.ddpg import Hyper
 
@@ -161,7 +161,7 @@ def sharded_vs_unsharded(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "out.npz"
     env = dict(os.environ, XLA_FLAGS="--xla_force_host_platform_device_count=4", JAX_PLATFORMS="cpu")
     proc = subprocess.run([sys.executable, str(HERE / "_sweep_sharded_check.py"), str(out)], env=env,
-                          capture_output=True, text=True, timeout=900)
+                          capture_output=True, text=True, timeout=900, check=False)
     assert proc.returncode == 0, proc.stderr[-4000:]
     return dict(np.load(out))
 
@@ -245,10 +245,10 @@ def test_distributed_settings_from_flags_and_env():
     assert sweep.distributed_settings(process_id=0, environ=env) == ("10.0.0.1:1234", 2, 0)  # flag wins
     assert sweep.distributed_settings("auto", environ={}) == ("auto", None, None)
     for kw, match in [
-        (dict(coordinator_address="h:1"), "JAX_NUM_PROCESSES, JAX_PROCESS_ID not set"),
-        (dict(coordinator_address="host", num_processes=2, process_id=0), "must be host:port"),
-        (dict(coordinator_address="h:1", num_processes=2, process_id=2), "0 <= process_id < num_processes"),
-        (dict(coordinator_address="h:1", num_processes="two", process_id=0), "must be integers"),
+        ({"coordinator_address": "h:1"}, "JAX_NUM_PROCESSES, JAX_PROCESS_ID not set"),
+        ({"coordinator_address": "host", "num_processes": 2, "process_id": 0}, "must be host:port"),
+        ({"coordinator_address": "h:1", "num_processes": 2, "process_id": 2}, "0 <= process_id < num_processes"),
+        ({"coordinator_address": "h:1", "num_processes": "two", "process_id": 0}, "must be integers"),
     ]:
         with pytest.raises(ValueError, match=match):
             sweep.distributed_settings(environ={}, **kw)
