@@ -136,18 +136,26 @@ def main(argv: Sequence[str] | None = None) -> dict:
     cfg, axes = parse(argv)
     # Multi-host first: jax.distributed.initialize must run before any JAX computation.
     sweep.initialize_distributed(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
-    import jax
-
-    from fp_jax import ddpg, filament, train
+    from fp_jax import filament
     from fp_jax.env import semicircle_env, straight_line_env
     from fp_jax.jax_setup import enable_compilation_cache
 
     enable_compilation_cache()
-    lead = jax.process_index() == 0
-    say = print if lead else (lambda *a, **k: None)
-
     env = {"semicircle": semicircle_env, "straight_line": straight_line_env}[cfg.task](n_steps=cfg.n_steps, ve=cfg.ve)
     params = env.make_params(filament.PLA(extrusion_speed=cfg.ve, h_conv=cfg.h_conv))
+    return report(cfg, axes, env, params)
+
+
+def report(cfg: SweepConfig, axes: dict[str, list[float]], env, params) -> dict:
+    """Runs the sweep of `cfg` x `axes` on a built env (fp_jax.train interface) and its params,
+    prints the table and throughput, writes <out>/<name>/metrics.json + reward_curves.png
+    (process 0 only) and returns the summary dict."""
+    import jax
+
+    from fp_jax import ddpg, train
+
+    lead = jax.process_index() == 0
+    say = print if lead else (lambda *a, **k: None)
     base = ddpg.Hyper(updates_per_step=cfg.updates_per_step)
     hypers, configs = sweep.grid(base, **axes)
     max_upd = int(np.max(np.asarray(hypers.updates_per_step)))

@@ -307,3 +307,29 @@ def test_cli_summary_numbers():
         assert r["spread_last"] == pytest.approx(float(last.max() - last.min()))
     text = cli.table([{"actor_lr": 1e-4}, {"actor_lr": 3e-4}], rows)
     assert "actor_lr=0.0001" in text and "actor_lr=0.0003" in text and len(text.splitlines()) == 3
+
+
+def test_cli_report_writes_metrics_and_figure(tmp_path, capsys):
+    """The CLI's report on the toy env (same interface as the printing env): table, json, figure."""
+    import json
+
+    from experiments import sweep as cli
+    from toy_env import ToyEnv, make_params
+
+    cfg = cli.SweepConfig(seeds=2, episodes=2, updates_per_step=2, grid=("sigma=0.1,0.2",), out=str(tmp_path))
+    axes = sweep.parse_grid(cfg.grid)
+    summary = cli.report(cfg, axes, ToyEnv(), make_params())
+    folder = tmp_path / "sweep"
+    saved = json.loads((folder / "metrics.json").read_text())
+    assert (folder / "reward_curves.png").stat().st_size > 0
+    rewards = np.asarray(saved["episode_reward_mean"])
+    chex.assert_shape(rewards, (2, 2, 2))  # (configs, seeds, episodes)
+    assert saved["configs"] == [{"sigma": 0.1}, {"sigma": 0.2}] and saved["n_devices"] == len(jax.devices())
+    for row, expected in zip(saved["summary"], cli.summarize(rewards)):
+        assert row["first"] == pytest.approx(expected["first"]) and row["last"] == pytest.approx(expected["last"])
+    np.testing.assert_array_equal(np.asarray(saved["n_updates"])[:, :, 0], 0)  # warmup: none in episode 1
+    assert np.all(np.asarray(saved["n_updates"])[:, :, 1] == 2 * 5)  # 5 steps of episode 2 x 2 updates
+    assert saved["throughput"]["trainings_per_s"] > 0 and saved["compile_s"] > 0
+    assert summary["summary"] == saved["summary"]
+    out = capsys.readouterr().out
+    assert "sigma=0.1" in out and "trainings/s" in out
