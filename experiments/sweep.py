@@ -33,6 +33,7 @@ import numpy as np  # noqa: E402
 from fp_jax import sweep  # noqa: E402
 
 TASKS = ("semicircle", "straight_line")
+TASK_VE = {"semicircle": 0.013, "straight_line": 0.010}  # as experiments.semicircle / straight_line
 DEFAULT_GRID = ("actor_lr=1e-4,3e-4",)
 
 
@@ -47,8 +48,8 @@ class SweepConfig:
     episodes: int = 2
     n_steps: int = 10
     updates_per_step: int = 16  # base value; a grid over updates_per_step overrides it
-    ve: float = 0.01  # extrusion speed, m/s
-    h_conv: float = 250.0  # convection coefficient, W/(m^2 K)
+    ve: float = 0.0  # extrusion speed, m/s; 0 = the task's experiment default (TASK_VE)
+    h_conv: float = 150.0  # convection coefficient, W/(m^2 K) (the experiments' weak fan)
     devices: int = 0  # first k devices; 0 = all devices of all processes
     out: str = "runs"
     name: str = "sweep"
@@ -141,8 +142,9 @@ def main(argv: Sequence[str] | None = None) -> dict:
     from fp_jax.jax_setup import enable_compilation_cache
 
     enable_compilation_cache()
-    env = {"semicircle": semicircle_env, "straight_line": straight_line_env}[cfg.task](n_steps=cfg.n_steps, ve=cfg.ve)
-    params = env.make_params(filament.PLA(extrusion_speed=cfg.ve, h_conv=cfg.h_conv))
+    ve = cfg.ve if cfg.ve > 0 else TASK_VE[cfg.task]
+    env = {"semicircle": semicircle_env, "straight_line": straight_line_env}[cfg.task](n_steps=cfg.n_steps, ve=ve)
+    params = env.make_params(filament.PLA(extrusion_speed=ve, h_conv=cfg.h_conv))
     return report(cfg, axes, env, params)
 
 
@@ -177,7 +179,9 @@ def report(cfg: SweepConfig, axes: dict[str, list[float]], env, params) -> dict:
     out = jax.block_until_ready(runner.execute(args, compiled))
     run_s = time.perf_counter() - t0
     metrics = runner.gather(out, n)
-    rewards = sweep.unflatten(metrics, G, S)["reward_mean"]  # (G, S, E)
+    # the paper's average episode reward (unweighted Eq. 12, env info "corr"), (G, S, E)
+    per_run = sweep.unflatten(metrics, G, S)
+    rewards = per_run["corr_mean"] if "corr_mean" in per_run else per_run["reward_mean"]
     rows = summarize(rewards)
     thr = {"trainings_per_s": n / run_s, "env_steps_per_s": n * E * L / run_s,
            "trainings_per_s_per_device": n / run_s / runner.n_devices}
