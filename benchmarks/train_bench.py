@@ -3,9 +3,11 @@ DDPG (1 seed, or V vmapped seeds) vs Stable-Baselines3 DDPG (PyTorch) on the Gym
 with the C MuJoCo strand (`fp_jax.gym.PrintGymEnv(backend="c")`).
 
 Both learn the same thing: a normalised correction c in [-1, 1]^3 on top of the feedforward
-action (Eq. 9, `action_mode="correction"`), with the same hyperparameters (fp_jax.ddpg.Hyper /
-train.TrainConfig defaults): actor lr 1e-4, critic lr 3e-3 (SB3 has one learning rate; the
-subclass below sets the two optimisers separately), tau 0.01, gamma 0.9, batch 16, buffer 1024,
+action (Eq. 9, `action_mode="correction"`), with the same hyperparameters, read from the
+fp_jax.ddpg.Hyper / train.TrainConfig defaults at run time (recorded in the JSON): actor and
+critic learning rates (SB3 has one; the subclass below sets the two optimisers separately), the
+actor's L2 pull to the feedforward (`actor_l2`, added to SB3's actor loss), the per-episode OU
+sigma decay (`sigma_decay`, a callback), tau, gamma, batch 16, buffer 1024,
 16 gradient updates per env step once 16 transitions are stored (the same count; checked),
 64-64 ReLU nets with tanh actor output and U[-3e-3, 3e-3] last layers, Adam(0.9, 0.999, 1e-8),
 OU noise theta 0.15 (per env step), reset every episode, added to the actor output and clipped
@@ -15,8 +17,8 @@ sigma is set to sigma sqrt((2 - theta) / 2) to give the same stationary std as f
 OU; PyTorch's default init of the hidden layers; float32 torch vs float32 JAX numerics.
 
 fp_jax is timed as compile (lower + compile of the jitted vmapped train) and run (the compiled
-call); "per seed" = run / V. SB3 is timed per seed (its own process state), including the first
-call's jit compiles of the rasteriser (reported separately as the env's first reset/step).
+call); "per seed" = run / V. SB3 is timed per seed (`model.learn`); the env's first reset/step
+(jit compiles of PrintEnv's rasteriser/observation) are timed separately and not included.
 SB3 and torch are imported only inside the SB3 part: the fp_jax part runs without them.
 Rewards are the env's training reward (PrintEnv's, incl. its weighting of the settled last
 step), mean per step of an episode, median over seeds. Episodes whose strand simulation blew up
@@ -98,6 +100,7 @@ def bench_sb3(env, params, episodes: int, seed: int) -> dict:
     import gymnasium
     import stable_baselines3 as sb3
     import torch
+    from stable_baselines3.common.callbacks import BaseCallback
     from stable_baselines3.common.monitor import Monitor
     from stable_baselines3.common.noise import OrnsteinUhlenbeckActionNoise
 
@@ -107,6 +110,12 @@ def bench_sb3(env, params, episodes: int, seed: int) -> dict:
     tcfg, hyper = train.TrainConfig(n_episodes=episodes), ddpg.Hyper()
     net = tcfg.net
     min_size = max(tcfg.warmup, tcfg.batch_size)
+    if float(getattr(hyper, "twin", 0.0)) > 0.5:
+        raise ValueError("Hyper.twin = 1 (clipped double Q) has no SB3 DDPG counterpart here (use sb3.TD3)")
+    actor_l2 = float(getattr(hyper, "actor_l2", 0.0))
+    sigma_decay = float(getattr(hyper, "sigma_decay", 1.0))
+    # SB3's OU is Euler-discretised: this sigma gives fp_jax's (exact OU) stationary std
+    sigma0 = float(hyper.sigma) * np.sqrt((2.0 - float(hyper.theta)) / 2.0)
 
     class TwoRateDDPG(sb3.DDPG):
         """SB3 DDPG with fp_jax's separate actor / critic learning rates and no random warm-up."""
@@ -142,9 +151,22 @@ def bench_sb3(env, params, episodes: int, seed: int) -> dict:
     genv.episode_returns, genv.episode_lengths, log.unstable = [], [], []
 
     noise = OrnsteinUhlenbeckActionNoise(
-        mean=np.zeros(3), sigma=hyper.sigma * np.sqrt((2.0 - hyper.theta) / 2.0) * np.ones(3),
-        theta=hyper.theta, dt=hyper.noise_dt,
+        mean=np.zeros(3), sigma=sigma0 * np.ones(3), theta=float(hyper.theta), dt=float(hyper.noise_dt),
     )
+
+    class SigmaDecay(BaseCallback):
+        """OU sigma of episode e (0-based) = sigma0 * sigma_decay**e, as train.episode_hyper."""
+
+        def __init__(self):
+            super().__init__()
+            self.episode = 0
+
+        def _on_step(self):
+            if np.any(self.locals["dones"]):
+                self.episode += 1
+                noise._sigma = sigma0 * sigma_decay**self.episode * np.ones(3)
+            return True
+
     model = TwoRateDDPG(
         "MlpPolicy", genv, learning_rate=hyper.critic_lr, buffer_size=tcfg.buffer_capacity,
         learning_starts=min_size - 1,  # SB3 trains after step t when t > learning_starts
@@ -163,9 +185,19 @@ def bench_sb3(env, params, episodes: int, seed: int) -> dict:
             last.bias.uniform_(-net.final_init, net.final_init)
     pol.actor_target.load_state_dict(pol.actor.state_dict())
     pol.critic_target.load_state_dict(pol.critic.state_dict())
+    if actor_l2 > 0:
+        # fp_jax's actor loss is -mean Q(s, mu) + actor_l2 mean |mu|^2 (pull to the feedforward).
+        # SB3's TD3/DDPG train() uses critic.q1_forward only in the actor loss, so returning
+        # Q - actor_l2 |a|^2 there adds exactly that term (the critic loss uses critic(...)).
+        q1 = pol.critic.q1_forward
+
+        def q1_with_l2(obs, actions):
+            return q1(obs, actions) - actor_l2 * (actions * actions).sum(dim=1, keepdim=True)
+
+        pol.critic.q1_forward = q1_with_l2
     steps = episodes * env.n_steps
     t0 = time.perf_counter()
-    model.learn(total_timesteps=steps)
+    model.learn(total_timesteps=steps, callback=SigmaDecay())
     t_run = time.perf_counter() - t0
     returns = np.asarray(genv.get_episode_rewards()) / env.n_steps
     res = {
@@ -174,6 +206,9 @@ def bench_sb3(env, params, episodes: int, seed: int) -> dict:
         "gradient_updates_per_seed": int(model._n_updates), "torch_threads": torch.get_num_threads(),
         "unstable_episodes_per_seed": [int(np.sum(log.unstable))], "unstable_episodes": log.unstable,
         "versions": {"stable_baselines3": sb3.__version__, "torch": torch.__version__},
+        "hyper": {"actor_lr": float(hyper.actor_lr), "critic_lr": float(hyper.critic_lr), "tau": float(hyper.tau),
+                  "gamma": float(hyper.gamma), "sigma_fp_jax": float(hyper.sigma), "sigma_sb3_euler": sigma0,
+                  "theta": float(hyper.theta), "actor_l2": actor_l2, "sigma_decay": sigma_decay},
         **summary(returns[None]),
     }
     print(f"  sb3 seed {seed}: run {t_run:8.1f}s (+{t_env_first:.1f}s env jit); reward ep1 {res['first_median']:.3f} "
