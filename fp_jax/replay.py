@@ -23,6 +23,13 @@ class Transition:
     next_obs: jax.Array
     done: jax.Array
 
+    @staticmethod
+    def zeros(obs_dim: int, act_dim: int) -> "Transition":
+        """An all-zero float32 transition: the example that fixes a buffer's leaf shapes."""
+        z = jnp.float32(0)
+        return Transition(jnp.zeros((obs_dim,), jnp.float32), jnp.zeros((act_dim,), jnp.float32), z,
+                          jnp.zeros((obs_dim,), jnp.float32), z)
+
 
 @struct.dataclass
 class ReplayBuffer:

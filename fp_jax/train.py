@@ -197,13 +197,7 @@ def make_train(config: TrainConfig, env):
                 f"env.feedforward(state) has shape {jnp.shape(env.feedforward(env_state))}, env.act_dim={env.act_dim}"
             )
         d = ddpg.init(k_init, env.obs_dim, env.act_dim, hyper, config.net, env.action_scale)
-        example = Transition(
-            obs=jnp.zeros((env.obs_dim,), jnp.float32),
-            action=jnp.zeros((env.act_dim,), jnp.float32),
-            reward=jnp.float32(0),
-            next_obs=jnp.zeros((env.obs_dim,), jnp.float32),
-            done=jnp.float32(0),
-        )
+        example = Transition.zeros(env.obs_dim, env.act_dim)
         ts = TrainState(
             ddpg=d,
             buffer=replay.init(config.buffer_capacity, example),

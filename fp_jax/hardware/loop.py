@@ -235,13 +235,7 @@ def _fresh(env: PrintEnv, config: LoopConfig):
     """(DDPGState, LoopState) of a new run, keys split as in `train.make_train`."""
     k_init, _k_env, k_run = jax.random.split(jax.random.PRNGKey(config.seed), 3)
     d = ddpg.init(k_init, env.obs_dim, env.act_dim, config.hyper, config.train.net, env.action_scale)
-    example = Transition(
-        obs=jnp.zeros((env.obs_dim,), jnp.float32),
-        action=jnp.zeros((env.act_dim,), jnp.float32),
-        reward=jnp.float32(0),
-        next_obs=jnp.zeros((env.obs_dim,), jnp.float32),
-        done=jnp.float32(0),
-    )
+    example = Transition.zeros(env.obs_dim, env.act_dim)
     ls = LoopState(
         buffer=replay.init(config.train.buffer_capacity, example),
         noise=noise.init((env.act_dim,)),
