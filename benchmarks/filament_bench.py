@@ -5,6 +5,12 @@ over a fixed 6-command leaning line, for one environment and vmapped over a batc
 parameter sets (different extrusion speeds). Writes runs/bench/filament_bench.json.
 
     python -m benchmarks.filament_bench [--n 10 40 100 200] [--batch 8] [--total-substeps 2000]
+        [--variants default sparse cg nocontact] [--no-batch]
+
+Variants change MuJoCo options of the same model, to see where the time goes (diagnostic; only
+`default` is the validated simulator): `sparse` (jacobian="sparse": sparse mass matrix), `cg`
+(CG solver instead of Newton), `nocontact` (bed contacts off: the share of the 2 N capsule-plane
+contacts, 8 N of the ~14 N constraint rows).
 """
 
 from __future__ import annotations
@@ -18,7 +24,9 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import mujoco
 import numpy as np
+from mujoco import mjx
 
 from fp_jax import filament as F
 
@@ -36,16 +44,36 @@ def commands(n_segments: int) -> np.ndarray:
     return np.concatenate([p, np.full((N_COMMANDS, 1), SPEED)], -1).astype(np.float32)
 
 
+VARIANTS = {
+    "default": lambda m: None,
+    "sparse": lambda m: setattr(m.opt, "jacobian", int(mujoco.mjtJacobian.mjJAC_SPARSE)),
+    "cg": lambda m: setattr(m.opt, "solver", int(mujoco.mjtSolver.mjSOL_CG)),
+    "nocontact": lambda m: setattr(m.opt, "disableflags", m.opt.disableflags | int(mujoco.mjtDisableBit.mjDSBL_CONTACT)),
+}
+
+
+def build_variant(cfg: F.SimConfig, variant: str) -> F.Filament:
+    """`F.build(cfg)` with one MuJoCo option changed (see module docstring)."""
+    sim = F.build(cfg)
+    if variant == "default":
+        return sim
+    m = F.mj_model(cfg)
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_REFSAFE)  # as F.build (refsafe is in _substep)
+    VARIANTS[variant](m)
+    return sim.replace(mjx_model=mjx.put_model(m))
+
+
 def _timed(fn, *args):
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
     return time.perf_counter() - t0, out
 
 
-def bench_one(n_segments: int, total_substeps: int, batch: int, repeats: int = 1) -> dict:
+def bench_one(n_segments: int, total_substeps: int, batch: int, repeats: int = 1,
+              variant: str = "default") -> dict:
     substeps = max(1, total_substeps // N_COMMANDS)
     cfg = F.SimConfig(n_segments=n_segments, segment_length=SEGMENT_LENGTH, substeps=substeps)
-    sim = F.build(cfg)
+    sim = build_variant(cfg, variant)
     cmds = jnp.asarray(commands(n_segments))
     start = jnp.zeros(2)
     total = substeps * N_COMMANDS
@@ -59,9 +87,10 @@ def bench_one(n_segments: int, total_substeps: int, batch: int, repeats: int = 1
     ves = np.linspace(0.5, 1.5, batch) * SPEED
     plas = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[F.PLA(extrusion_speed=float(v)) for v in ves])
 
-    res = {"n_segments": n_segments, "substeps_per_command": substeps, "total_substeps": total,
-           "batch": batch}
-    for name, fn, pla, b in (("single", single, pla1, 1), ("batched", batched, plas, batch)):
+    res = {"n_segments": n_segments, "variant": variant, "substeps_per_command": substeps,
+           "total_substeps": total, "batch": batch, "load_avg": list(os.getloadavg())}
+    cases = [("single", single, pla1, 1)] + ([("batched", batched, plas, batch)] if batch > 1 else [])
+    for name, fn, pla, b in cases:
         t_first, out = _timed(fn, sim, pla, cmds)
         runs = [_timed(fn, sim, pla, cmds)[0] for _ in range(repeats)]
         t_run = min(runs)
@@ -77,9 +106,52 @@ def bench_one(n_segments: int, total_substeps: int, batch: int, repeats: int = 1
             "dt_exceeded": bool(np.any(out.dt_exceeded)),
             "finite": bool(np.all(np.isfinite(np.asarray(out.data.qpos)))),
         }
-        print(f"  N={n_segments:4d} {name:8s} first {t_first:7.2f}s run {t_run:7.3f}s "
+        print(f"  N={n_segments:4d} {variant:9s} {name:8s} first {t_first:7.2f}s run {t_run:7.3f}s "
               f"compile {t_first - t_run:7.2f}s  {b * total / t_run:9.0f} env-substeps/s", flush=True)
     return res
+
+
+def bench_stages(n_segments: int, repeats: int = 20, variant: str = "default") -> dict:
+    """Wall time of each stage of one `mjx.step` on a fully extruded strand of N segments (us):
+    position stage (kinematics, mass matrix, collision, constraint rows), collision alone,
+    velocity + acceleration, the constraint solver and the implicitfast integrator, and the whole
+    `F._substep` for comparison. Each stage is jitted on its own (a small compile each)."""
+    from mujoco.mjx._src import collision_driver, forward, solver
+
+    cfg = F.SimConfig(n_segments=n_segments, segment_length=SEGMENT_LENGTH, substeps=1)
+    sim = build_variant(cfg, variant)
+    pla = F.PLA(extrusion_speed=SPEED)
+    s = F.straight_strand(sim, pla, jnp.zeros(2), 1.2, n_segments, 150.0)
+    eq = jnp.concatenate([jnp.ones(n_segments, bool), jnp.zeros(n_segments, bool)])
+    m, d = sim.mjx_model, s.data.replace(eq_active=eq)
+    stages = {
+        "fwd_position": forward.fwd_position,
+        "collision": collision_driver.collision,
+        "fwd_velocity+acceleration": lambda m, d: forward.fwd_acceleration(
+            m, forward.fwd_actuation(m, forward.fwd_velocity(m, d))),
+        "solver": solver.solve,
+        "implicit": forward.implicit,
+        "mjx.step": mjx.step,
+    }
+    out = {"n_segments": n_segments, "variant": variant, "nv": int(m.nv), "load_avg": list(os.getloadavg())}
+    d_in = {"fwd_position": d, "collision": d, "mjx.step": d}
+    d_pos = jax.jit(forward.fwd_position)(m, d)
+    d_acc = jax.jit(stages["fwd_velocity+acceleration"])(m, d_pos)
+    d_in.update({"fwd_velocity+acceleration": d_pos, "solver": d_acc, "implicit": jax.jit(solver.solve)(m, d_acc)})
+    out["nefc"] = int(d_pos._impl.efc_J.shape[0])
+    for name, fn in stages.items():
+        f = jax.jit(fn)
+        t_first, _ = _timed(f, m, d_in[name])
+        t = min(_timed(f, m, d_in[name])[0] for _ in range(repeats))
+        out[name] = {"us": 1e6 * t, "compile_s": t_first - t}
+    sub = jax.jit(lambda sim_, pla_, s_: F._substep(sim_, pla_, s_, s_.nozzle, jnp.float32(1e-3),
+                                                     jnp.bool_(True), jnp.bool_(False)))
+    t_first, _ = _timed(sub, sim, pla, s)
+    t = min(_timed(sub, sim, pla, s)[0] for _ in range(repeats))
+    out["F._substep"] = {"us": 1e6 * t, "compile_s": t_first - t}
+    print(f"  N={n_segments} {variant} nv={out['nv']} nefc={out['nefc']}: " + ", ".join(
+        f"{k} {v['us']:.0f} us" for k, v in out.items() if isinstance(v, dict)), flush=True)
+    return out
 
 
 def _cpu_model() -> str:
@@ -105,17 +177,23 @@ def machine() -> dict:
 
 
 def table(results: list[dict]) -> str:
-    base = results[0]
-    rows = ["| N | substeps | compile 1 env (s) | substeps/s 1 env | us/substep 1 env | compile batch (s) "
-            "| env-substeps/s batch | us/env-substep batch | cost/substep vs N=%d (1 env) |" % base["n_segments"],
-            "|---|---|---|---|---|---|---|---|---|"]
+    base = {}
     for r in results:
-        s, b = r["single"], r["batched"]
-        rel = s["us_per_env_substep"] / base["single"]["us_per_env_substep"]
-        rel_n = r["n_segments"] / base["n_segments"]
-        rows.append(f"| {r['n_segments']} | {r['total_substeps']} | {s['compile_s']:.1f} | {s['substeps_per_s']:.0f} "
+        base.setdefault(r.get("variant", "default"), r)
+    rows = ["| variant | N | substeps | compile 1 env (s) | substeps/s 1 env | us/substep 1 env | compile batch (s) "
+            "| env-substeps/s batch | us/env-substep batch | cost/substep vs first N (1 env) | load avg |",
+            "|---|---|---|---|---|---|---|---|---|---|---|"]
+    nan = {"compile_s": float("nan"), "env_substeps_per_s": float("nan"), "us_per_env_substep": float("nan")}
+    for r in results:
+        v = r.get("variant", "default")
+        s, b = r["single"], r.get("batched", nan)
+        b0 = base[v]
+        rel = s["us_per_env_substep"] / b0["single"]["us_per_env_substep"]
+        rel_n = r["n_segments"] / b0["n_segments"]
+        rows.append(f"| {v} | {r['n_segments']} | {r['total_substeps']} | {s['compile_s']:.1f} | {s['substeps_per_s']:.0f} "
                     f"| {s['us_per_env_substep']:.0f} | {b['compile_s']:.1f} | {b['env_substeps_per_s']:.0f} "
-                    f"| {b['us_per_env_substep']:.0f} | {rel:.2f}x (N ratio {rel_n:.0f}x) |")
+                    f"| {b['us_per_env_substep']:.0f} | {rel:.2f}x (N ratio {rel_n:.0f}x) "
+                    f"| {r.get('load_avg', [float('nan')])[0]:.1f} |")
     return "\n".join(rows)
 
 
@@ -128,6 +206,11 @@ def main(argv=None):
                     help="substeps per run for N >= --large-n (default: same as --total-substeps)")
     ap.add_argument("--large-n", type=int, default=200, help="N from which --total-substeps-large applies")
     ap.add_argument("--repeats", type=int, default=1, help="timed calls after the first (min is kept)")
+    ap.add_argument("--variants", nargs="+", default=["default"], choices=sorted(VARIANTS),
+                    help="MuJoCo option variants to time (diagnostic, see module docstring)")
+    ap.add_argument("--no-batch", action="store_true", help="time 1 env only (no vmapped batch)")
+    ap.add_argument("--stages", action="store_true",
+                    help="instead: time each stage of one mjx.step per N and variant (where the time goes)")
     ap.add_argument("--out", default="runs/bench/filament_bench.json")
     args = ap.parse_args(argv)
     info = machine()
@@ -135,10 +218,18 @@ def main(argv=None):
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
     results = []
+    if args.stages:
+        for n in args.n:
+            for variant in args.variants:
+                results.append(bench_stages(n, max(args.repeats, 5), variant))
+                out.write_text(json.dumps({"machine": info, "stages": results}, indent=2))
+        print("wrote", out)
+        return
     for n in args.n:
         large = n >= args.large_n and args.total_substeps_large
         total = args.total_substeps_large if large else args.total_substeps
-        results.append(bench_one(n, total, args.batch, args.repeats))
+        for variant in args.variants:
+            results.append(bench_one(n, total, 1 if args.no_batch else args.batch, args.repeats, variant))
         # written after every N so a long run keeps what it measured
         out.write_text(json.dumps({"machine": info, "speed_m_s": SPEED, "segment_length_m": SEGMENT_LENGTH,
                                    "n_commands": N_COMMANDS, "argv": vars(args), "results": results}, indent=2))
