@@ -180,8 +180,8 @@ def table(results: list[dict]) -> str:
     base = {}
     for r in results:
         base.setdefault(r.get("variant", "default"), r)
-    rows = ["| variant | N | substeps | compile 1 env (s) | substeps/s 1 env | us/substep 1 env | compile batch (s) "
-            "| env-substeps/s batch | us/env-substep batch | cost/substep vs first N (1 env) | load avg |",
+    rows = [("| variant | N | substeps | compile 1 env (s) | substeps/s 1 env | us/substep 1 env | compile batch (s) "
+             "| env-substeps/s batch | us/env-substep batch | cost/substep vs first N (1 env) | load avg |"),
             "|---|---|---|---|---|---|---|---|---|---|---|"]
     nan = {"compile_s": float("nan"), "env_substeps_per_s": float("nan"), "us_per_env_substep": float("nan")}
     for r in results:
