@@ -205,15 +205,24 @@ class PrintEnv:
         strand = jax.lax.cond(
             last, lambda s: filament.settle(params.sim, params.pla, s, self.settle_s), lambda s: s, strand
         )
+        return self.finish_step(state, strand, clipped, a)
+
+    def finish_step(self, state: State, strand, clipped, action, unstable=False) -> State:
+        """The part of `step` after the physics: observe the new strand (settled if this was
+        the last move), reward it, flag divergence. Public so that another physics backend (the
+        C MuJoCo strand of fp_jax.gym) scores its strand exactly as this env does.
+
+        A strand state that is not finite (the simulation diverged), or one a backend reports
+        `unstable`, must not leak into the learner: the print counts as failed (reward 0,
+        observation 0) and info["diverged"] says so."""
+        params = state.params
         t = state.t + 1
+        last = t == self.n_steps
         obs, r, nodes, s = self._observe(params, strand, t)
-        # A strand state that is no longer finite (the simulation diverged, e.g. a collapse
-        # with dt past the limit) must not leak NaN into the learner: the print counts as
-        # failed (reward 0, observation 0) and info["diverged"] says so.
-        ok = jnp.all(jnp.isfinite(nodes)) & jnp.all(jnp.isfinite(obs)) & jnp.isfinite(r)
+        ok = jnp.all(jnp.isfinite(nodes)) & jnp.all(jnp.isfinite(obs)) & jnp.isfinite(r) & ~jnp.asarray(unstable)
         obs = jnp.where(ok, obs, 0.0)
         r = jnp.where(ok, r, 0.0)
-        info = self._info(strand, nodes, s, clipped, a, corr=r)
+        info = self._info(strand, nodes, s, clipped, action, corr=r)
         info["diverged"] = ~ok
         reward = jnp.where(last, params.final_weight * r, r)
         return state.replace(strand=strand, t=t, obs=obs, reward=reward, done=last, info=info)

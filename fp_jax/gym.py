@@ -60,20 +60,10 @@ def _clip(env: PrintEnv, state, action):
 
 
 @functools.partial(jax.jit, static_argnums=0)
-def _observe(env: PrintEnv, state, strand, t, unstable):
-    """The post-physics part of `PrintEnv.step` for a C strand copied into a FilamentState:
-    PrintEnv's observation and Eq. 12 value; a diverged strand (here: MuJoCo reset an unstable
-    state, or anything non-finite) counts as a failed print, observation 0 and reward 0, as
-    PrintEnv does with a NaN MJX strand; the last, settled step's reward is weighted by
-    `params.final_weight` where the env has one. Returns (state, nodes, corr, diverged)."""
-    obs, corr, nodes, _ = env._observe(state.params, strand, t)
-    ok = ~unstable & jnp.all(jnp.isfinite(nodes)) & jnp.all(jnp.isfinite(obs)) & jnp.isfinite(corr)
-    obs = jnp.where(ok, obs, 0.0)
-    corr = jnp.where(ok, corr, 0.0)
-    done = t == env.n_steps
-    weight = getattr(state.params, "final_weight", None)
-    reward = corr if weight is None else jnp.where(done, weight * corr, corr)
-    return state.replace(strand=strand, t=t, obs=obs, reward=reward, done=done), nodes, corr, ~ok
+def _finish(env: PrintEnv, state, strand, clipped, applied, unstable):
+    """PrintEnv's own post-physics step for a C strand copied into a FilamentState (a strand
+    MuJoCo had to reset as unstable counts as diverged, a failed print)."""
+    return env.finish_step(state, strand, clipped, applied, unstable)
 
 
 class PrintGymEnv(gymnasium.Env):
@@ -186,8 +176,8 @@ class PrintGymEnv(gymnasium.Env):
             if t == self.env.n_steps - 1:
                 self.c_strand.settle(self.env.settle_s)
             strand = self.c_strand.to_filament_state(self._state.strand)
-            self._state, nodes, corr, diverged = _observe(
-                self.env, self._state, strand, jnp.int32(t + 1), jnp.bool_(self.c_strand.unstable))
+            self._state = _finish(self.env, self._state, strand, clipped, applied, jnp.bool_(self.c_strand.unstable))
+            nodes, corr, diverged = (self._state.info[k] for k in ("nodes", "corr", "diverged"))
         obs = np.asarray(self._state.obs, np.float32)
         terminated = bool(self._state.done)
         info = self._info(nodes, clipped, applied)
