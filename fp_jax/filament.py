@@ -190,8 +190,18 @@ def mj_model(cfg: SimConfig = SimConfig(), pla: PLA = PLA()) -> mujoco.MjModel:
 
 
 def build(cfg: SimConfig = SimConfig(), pla: PLA = PLA()) -> Filament:
-    """Compile the MJCF for `cfg` (host side, once); physical parameters stay free (pytree)."""
-    return Filament(cfg=cfg, mjx_model=mjx.put_model(mj_model(cfg, pla)))
+    """Compile the MJCF for `cfg` (host side, once); physical parameters stay free (pytree).
+
+    MJX's own refsafe (timeconst = max(timeconst, 2 dt)) is switched off in the MJX model and
+    applied in `_substep` instead (`_refsafe`), with the same forward result: MJX applies it to
+    every constraint row, including the masked rows of inactive `connect`s whose solref it has
+    zeroed, where k = 1 / (timeconst dampratio)^2 is inf in the untaken branch of a `where`; with
+    a traced dt that turns every reverse-mode derivative through dt into 0 * inf = NaN.
+    The C MuJoCo model (`mj_model`) keeps refsafe on.
+    """
+    m = mj_model(cfg, pla)
+    m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_REFSAFE)
+    return Filament(cfg=cfg, mjx_model=mjx.put_model(m))
 
 
 @struct.dataclass
@@ -340,6 +350,17 @@ def _joint_geometry(sim: Filament, state: FilamentState):
     return theta, active, jnp.pi * r4_j / 4.0, t_j
 
 
+def _refsafe(m: mjx.Model, eq_active, dt):
+    """MuJoCo's refsafe, timeconst >= 2 dt (s), as MJX applies it, but only to active equality
+    rows: inactive rows keep the model's constant solref, so no derivative reaches dt through the
+    rows MJX masks (see `build`). Contacts: both geoms share one solref, so clamping each geom's
+    timeconst equals clamping the mixed one."""
+    tc_eq = m.eq_solref[:, 0]
+    tc_eq = jnp.where(eq_active, jnp.maximum(tc_eq, 2.0 * dt), tc_eq)
+    tc_geom = jnp.maximum(m.geom_solref[:, 0], 2.0 * dt)
+    return m.eq_solref.at[:, 0].set(tc_eq), m.geom_solref.at[:, 0].set(tc_geom)
+
+
 def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding, hold):
     """One physics substep of length dt (s): nozzle to p_new (m), emit, cool, material law, MJX."""
     cfg = sim.cfg
@@ -419,7 +440,10 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     # (omega dt <= ~1.4); quasi-static results do not depend on inertia (see module docstring).
     k_dof = k_new + jnp.concatenate([k_new[1:], jnp.zeros(1)])
     armature = m.dof_armature.at[2::3].set(cfg.armature_factor * dt**2 * k_dof)
+    eq_solref, geom_solref = _refsafe(m, eq_active, dt)
     m = m.replace(
+        eq_solref=eq_solref,
+        geom_solref=geom_solref,
         dof_armature=armature,
         tendon_stiffness=k_new,
         tendon_damping=k_new * cfg.tau_num,
