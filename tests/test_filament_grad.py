@@ -1,0 +1,149 @@
+"""Gradients through the MJX strand model (issue 2): finite, and equal to finite differences.
+
+Reverse-mode derivatives of the final centre line with respect to the nozzle commands (targets
+and speeds) and to material parameters, over one control step (24 substeps) and over three steps
+plus a free settle (152 substeps), for a small strand (N = 8) that already has segments, inactive
+(parked) segments and a segment emitted inside the differentiated horizon.
+
+One `jax.jacrev` of a 2-vector [after step 1, after 3 steps + settle] and one vmapped forward
+batch of +-eps perturbations are compiled once per module (module-scoped fixture).
+
+Directional derivatives along the target are taken perpendicular to the motion, so that the
+nozzle's path length (which decides *when* a segment is emitted, a discrete event with no
+derivative) changes only to second order and the central differences do not straddle an event.
+"""
+
+import chex
+import jax
+import jax.numpy as jnp
+import numpy as np
+import pytest
+
+from fp_jax import filament as F
+
+N = 8
+L_SEG = 1.5e-3  # m
+SUBSTEPS = 24
+VE = 0.01  # m/s
+MOVE = 0.55e-3  # m per command: dt = MOVE / VE / SUBSTEPS = 2.3 ms <= dt_max
+LEAN = 0.7  # rad from vertical
+N_PRE = 8  # commands printed before the differentiated horizon (2 segments, 1.4 mm pending path)
+H = 3  # differentiated commands; a segment is emitted in the first and in the third
+SETTLE_S = 0.2  # s, free settle after the horizon (nozzle released, no extrusion)
+W = np.array([1.0, 0.5])  # the scalar: sum over centre-line nodes of x + 0.5 z (m)
+
+DIR = np.array([np.sin(LEAN), np.cos(LEAN)])
+PERP = np.array([np.cos(LEAN), -np.sin(LEAN)])  # perpendicular to the motion (towards the sag side)
+MATERIAL = ("h_conv", "viscosity_extrude", "t_extrude", "modulus_rubber", "modulus_glass")
+
+
+def commands(k0, k1):
+    """Commands k0..k1-1 of a straight leaning line at VE: (k1-k0, 3) of target (m), speed (m/s)."""
+    k = np.arange(k0, k1) + 1
+    return np.concatenate([MOVE * k[:, None] * DIR[None], np.full((k1 - k0, 1), VE)], -1).astype(np.float32)
+
+
+def pla_with(**kw):
+    return F.PLA(extrusion_speed=VE, **kw)
+
+
+def outputs(sim, c, pla, s):
+    """[scalar after the first command, scalar after all commands and the settle] (m), and
+    (segments after the first command, dt_exceeded at the end) as aux."""
+    s1 = F.step(sim, pla, s, c[0])
+    s_end = F.settle(sim, pla, F.print_path(sim, pla, s1, c[1:]), SETTLE_S)
+    out = jnp.stack([jnp.sum(F.centre_line(sim, s1) * W), jnp.sum(F.centre_line(sim, s_end) * W)])
+    return out, (s1.n_active, s_end.dt_exceeded)
+
+
+def _cases(pla):
+    """Perturbations (d_cmds (H, 3), {material: eps}): targets perpendicular to the motion (m),
+    speeds (m/s) of the first and last command, then 1% of each material parameter."""
+    cases = []
+    for k in range(H):
+        dc = np.zeros((H, 3), np.float32)
+        dc[k, :2] = 2e-5 * PERP
+        cases.append((dc, {}))
+    for k in (0, H - 1):
+        dc = np.zeros((H, 3), np.float32)
+        dc[k, 2] = 2e-4
+        cases.append((dc, {}))
+    zero = np.zeros((H, 3), np.float32)
+    cases += [(zero, {n: 0.01 * getattr(pla, n)}) for n in MATERIAL[:4]]
+    return cases
+
+
+@pytest.fixture(scope="module")
+def setup():
+    """Pre-printed state, the Jacobian of `outputs` and central differences of all `_cases`."""
+    sim = F.build(F.SimConfig(n_segments=N, segment_length=L_SEG, substeps=SUBSTEPS))
+    pla = pla_with()
+    pre = jax.jit(lambda sim_, pla_, c: F.print_path(sim_, pla_, F.init(sim_, pla_, jnp.zeros(2)), c))(
+        sim, pla, commands(0, N_PRE)
+    )
+    cmds = jnp.asarray(commands(N_PRE, N_PRE + H))
+    jac, aux = jax.jit(jax.jacrev(outputs, argnums=(1, 2), has_aux=True))(sim, cmds, pla, pre)
+    cases = _cases(pla)
+    cs, plas = [], []
+    for dc, dp in cases:
+        for sgn in (1.0, -1.0):
+            cs.append(np.asarray(cmds) + sgn * dc)
+            plas.append(pla_with(**{k: getattr(pla, k) + sgn * v for k, v in dp.items()}))
+    plas = jax.tree_util.tree_map(lambda *x: jnp.asarray(np.array(x, np.float32)), *plas)
+    vals, _ = jax.jit(jax.vmap(outputs, in_axes=(None, 0, 0, None)))(sim, jnp.asarray(np.stack(cs)), plas, pre)
+    vals = np.asarray(vals)
+    fd = [(vals[2 * i] - vals[2 * i + 1]) / 2.0 for i in range(len(cases))]  # per (dc, dp), not per unit
+    g_cmd, g_pla = jac
+    pred = [np.einsum("ohc,hc->o", np.asarray(g_cmd), dc)
+            + sum(np.asarray(getattr(g_pla, k)) * v for k, v in dp.items()) for dc, dp in cases]
+    return {"sim": sim, "pla": pla, "pre": pre, "cmds": cmds, "jac": jac, "aux": aux, "cases": cases,
+            "fd": fd, "pred": pred}
+
+
+def test_preconditions(setup):
+    """The horizon starts with segments and parked segments, emits inside it; dt <= dt_max."""
+    n1, dt_exceeded = setup["aux"]
+    assert 0 < int(setup["pre"].n_active) < N
+    assert int(n1) == int(setup["pre"].n_active) + 1
+    assert not bool(dt_exceeded)
+
+
+def test_gradients_finite_and_shaped(setup):
+    g_cmd, g_pla = setup["jac"]
+    chex.assert_shape(g_cmd, (2,) + setup["cmds"].shape)
+    chex.assert_type(g_cmd, jnp.float32)
+    chex.assert_tree_all_finite((g_cmd, g_pla))
+    chex.assert_shape(g_pla.h_conv, (2,))
+    assert np.abs(np.asarray(g_cmd[0, 0, :2])).max() > 0.1  # the first target places the new segment
+    for name in MATERIAL:  # E_glass: finite, ~0 for a hot strand (not compared with differences)
+        assert np.isfinite(np.asarray(getattr(g_pla, name))).all(), name
+    for name in MATERIAL[:4]:
+        assert float(getattr(g_pla, name)[1]) != 0.0, name
+
+
+def test_one_step_matches_central_differences(setup):
+    """Over one control step (24 substeps, one emission) reverse mode equals central differences
+    to 1% (measured: <= 0.1% on a 2-core CPU) for the target; the step's own speed only moves
+    the scalar through dt (cooling, extruded mass) and is compared on the long horizon."""
+    pred, fd = setup["pred"][0][0], setup["fd"][0][0]
+    assert abs(fd) > 1e-7  # resolved far above float32 round-off of the scalar (~2e-9)
+    np.testing.assert_allclose(pred, fd, rtol=0.01)
+    for k in (1, 2):  # later commands cannot act before they run
+        assert setup["pred"][k][0] == 0.0 and setup["fd"][k][0] == 0.0
+
+
+def test_long_horizon_matches_central_differences(setup):
+    """Three steps + 0.2 s settle (152 substeps): commands and material parameters against central
+    differences. Measured disagreement (2-core CPU, float32): commands <= 14 %, h_conv 20 %,
+    viscosity, t_extrude, E_rubber <= 3 %: the soft contact/constraint solve (one Newton iteration,
+    line search, active-set switches) makes the long-horizon map less smooth than one step's.
+    The first command's speed is not compared: its effect (~1e-7 m) is below the spread of the
+    central difference itself (+1.1e-7 and -1.7e-7 m in two batch layouts of the same forward)."""
+    names = ["target 1", "target 2", "target 3", "speed 1", "speed 3"] + list(MATERIAL[:4])
+    for name, p, f in zip(names, setup["pred"], setup["fd"]):
+        print(f"{name:18s} grad {p[1]: .4e}  central diff {f[1]: .4e}")
+    for name, p, f in zip(names, setup["pred"], setup["fd"]):
+        if name == "speed 1":
+            continue
+        assert abs(f[1]) > 3e-8, name  # well above float32 round-off
+        np.testing.assert_allclose(p[1], f[1], rtol=0.3, err_msg=name)
