@@ -8,7 +8,8 @@ parameter sets (different extrusion speeds). Writes runs/bench/filament_bench.js
         [--variants default sparse cg nocontact] [--no-batch]
 
 Variants change MuJoCo options of the same model, to see where the time goes (diagnostic; only
-`default` is the validated simulator): `sparse` (jacobian="sparse": sparse mass matrix), `cg`
+`default` is the validated simulator): `sparse` (jacobian="sparse": sparse mass matrix; MJX's AUTO already
+picks it for nv >= 60, i.e. N >= 20, so there it is a no-op control of the timing noise), `cg`
 (CG solver instead of Newton), `nocontact` (bed contacts off: the share of the 2 N capsule-plane
 contacts, 8 N of the ~14 N constraint rows).
 """
