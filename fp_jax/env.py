@@ -179,11 +179,19 @@ class PrintEnv:
         return state.params.feedforward[jnp.minimum(state.t, self.n_steps - 1)]
 
     def clip_action(self, state: State, action):
-        """Clip to the workspace box, the step length limit and [v_min, v_max]; flags (3,)."""
+        """Clip to the workspace box, the step length limit and [v_min, v_max]; flags (3,).
+
+        The nozzle tip also stays one strand diameter above the bed surface (z >= bed + 2 r,
+        i.e. z >= r with the default bed at z = -r): lower, it would press the strand it lays
+        into the bed. (A thickened strand dragged along the bed at z = 0 made the contact and
+        the strand's constraints fight until the simulation diverged.)"""
         ws = self.workspace
         a = jnp.asarray(action, jnp.float32)
         p0 = state.strand.nozzle
-        lo = jnp.array([ws.x_min, ws.z_min])
+        r = state.params.pla.nozzle_radius
+        cfg_bed = state.params.sim.cfg.bed_z
+        bed_surface = -r if cfg_bed is None else cfg_bed
+        lo = jnp.stack([jnp.float32(ws.x_min), jnp.maximum(jnp.float32(ws.z_min), bed_surface + 2.0 * r)])
         hi = jnp.array([ws.x_max, ws.z_max])
         p = jnp.clip(a[:2], lo, hi)
         d = p - p0
