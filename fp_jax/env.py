@@ -172,7 +172,7 @@ class PrintEnv:
             obs=obs,
             reward=jnp.float32(0.0),
             done=jnp.bool_(False),
-            info=dict(self._info(strand, nodes, s, jnp.zeros(3, bool), corr=r0), diverged=jnp.bool_(False)),
+            info=self._info(strand, nodes, s, jnp.zeros(3, bool), corr=r0, diverged=jnp.bool_(False)),
         )
 
     def feedforward(self, state: State) -> jax.Array:
@@ -230,15 +230,15 @@ class PrintEnv:
         ok = jnp.all(jnp.isfinite(nodes)) & jnp.all(jnp.isfinite(obs)) & jnp.isfinite(r) & ~jnp.asarray(unstable)
         obs = jnp.where(ok, obs, 0.0)
         r = jnp.where(ok, r, 0.0)
-        info = self._info(strand, nodes, s, clipped, action, corr=r)
-        info["diverged"] = ~ok
+        info = self._info(strand, nodes, s, clipped, action, corr=r, diverged=~ok)
         reward = jnp.where(last, params.final_weight * r, r)
         return state.replace(strand=strand, t=t, obs=obs, reward=reward, done=last, info=info)
 
     @staticmethod
-    def _info(strand, nodes, s, clipped, action=None, corr=None):
+    def _info(strand, nodes, s, clipped, action=None, corr=None, diverged=None):
         return {
             "corr": jnp.float32(0.0) if corr is None else corr,
+            "diverged": jnp.bool_(False) if diverged is None else diverged,
             "clipped": clipped,
             "action": jnp.zeros(3) if action is None else action,
             "nodes": nodes,
