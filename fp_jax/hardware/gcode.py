@@ -183,7 +183,8 @@ class GcodeConnection:
                 self._ser.reset_input_buffer()
             except (serial.SerialException, OSError) as e:
                 raise HardwareError(f"serial port {self.port!r} failed: {e}") from e
-            self._buf.clear()
+            # replies still in flight (e.g. a late ok) must not ack M110
+            self._drain_quiet(self.timeout_s)
             self._next_n = 0
             self._send_locked("M110 N0", self.timeout_s)
 
@@ -222,6 +223,31 @@ class GcodeConnection:
         except (serial.SerialException, OSError) as e:
             raise HardwareError(f"writing to serial port {self.port!r} failed: {e}") from e
         self.bytes_written += len(data)
+
+    ERROR_OK_WAIT_S = 0.5  # s, how long to wait for the `ok` Marlin sends after an `Error:` line
+    QUIET_S = 0.05  # s of silence that `resync` takes as "nothing more in flight"
+
+    def _consume_ok(self, wait_s: float) -> None:
+        """Read and drop lines up to the next ``ok`` (or for `wait_s` s at most).
+
+        Marlin acknowledges a line that it answered with ``Error:`` as well; left in the input,
+        that ``ok`` would later be taken as the acknowledgement of the next line sent.
+        A halted firmware sends none, hence the bound.
+        """
+        deadline = time.monotonic() + wait_s
+        while (raw := self._readline(deadline)) is not None:
+            if raw.strip().lower().startswith(b"ok"):
+                return
+
+    def _drain_quiet(self, limit_s: float) -> None:
+        """Drop input until the port has been silent for QUIET_S s (at most `limit_s` s)."""
+        end = time.monotonic() + limit_s
+        self._buf.clear()
+        while time.monotonic() < end:
+            quiet_until = min(end, time.monotonic() + self.QUIET_S)
+            if self._readline(quiet_until) is None and not self._buf:
+                return
+            self._buf.clear()
 
     def _readline(self, deadline: float) -> bytes | None:
         """Next complete line (without line ending), or None at the deadline (monotonic s)."""
@@ -306,6 +332,7 @@ class GcodeConnection:
             if low.startswith("error:") or low.startswith("!!"):
                 if _RECOVERABLE_RE.search(text):
                     continue  # Marlin sends Resend: next
+                self._consume_ok(min(timeout, self.ERROR_OK_WAIT_S))
                 raise FirmwareError(f"firmware error after {where}: {text}")
             if "unknown command" in low:
                 raise FirmwareError(f"firmware did not understand {where}: {text}")
