@@ -4,12 +4,17 @@ For each plant (print speed ve, convection coefficient h) this prints the task w
   * the feedforward actions (episode 1 of every training),
   * every constant normalised correction c on a k^3 grid (a = a_r,t + scale * c at each step),
   * B random per-step correction sequences c_t ~ U[-1, 1]^3 (a crude search over open-loop plans),
+  * optionally (--cem-iters K), a cross-entropy-method search over per-step plans: a Gaussian
+    over c (n_steps, 3) starting at the feedforward (mean 0), P plans per iteration, refit to the
+    best E by the env's *training* return (Eq. 12 with the settled last step weighted, what DDPG
+    maximises); the running best plan is kept (elitism), so CEM never reports below feedforward,
 and reports the average episode reward (the quantity of the paper's Figs. 7/8), the final-step
 reward and the final centre line's distance from the desired curve. The best of these is a lower
 bound on what a learned policy can reach, so it says whether "+15% over episode 1" is possible on
 that plant at all. All rollouts of one ve are one jitted vmap (fast on a GPU).
 
     python -m benchmarks.headroom --task semicircle --ve 0.01 0.015 --h-conv 250 120 --grid 3 --random 64
+    python -m benchmarks.headroom --task semicircle --ve 0.013 --h-conv 150 --cem-iters 10 --cem-pop 128
 """
 
 from __future__ import annotations
@@ -24,27 +29,94 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fp_jax import curves, env as env_mod, filament
+from fp_jax import curves, filament
+from fp_jax import env as env_mod
 from fp_jax.jax_setup import enable_compilation_cache
 
 TASKS = {"semicircle": env_mod.semicircle_env, "straight_line": env_mod.straight_line_env}
 
 
-def rollout(env, params, corrections):
+def rollout(env, params, corrections, with_training_reward=False):
     """Episode with normalised corrections (n_steps, 3); returns (rewards (n,), dev_mean_m,
-    dev_max_m) with the deviation of the final centre line from the desired curve."""
+    dev_max_m) with the deviation of the final centre line from the desired curve. Rewards are
+    the unweighted Eq. 12 values (`info["corr"]`); with `with_training_reward` also the env's
+    training rewards (n,) (last step weighted) as a 4th output. Diverged prints score 0."""
     poly = curves.dense_polyline(env.curve)
     s = env.reset(jax.random.PRNGKey(0), params)
 
     def body(s, c):
         s2 = env.step(s, env.feedforward(s) + env.action_scale * c)
-        return s2, s2.reward
+        return s2, (s2.info["corr"], s2.reward)
 
-    s, r = jax.lax.scan(body, s, corrections)
+    s, (r, r_train) = jax.lax.scan(body, s, corrections)
     nodes, mask = s.info["nodes"], s.info["mask"]
     d = curves.distance_to_polyline(nodes[1:], poly)
     w = mask.astype(d.dtype)
-    return r, jnp.sum(d * w) / jnp.maximum(jnp.sum(w), 1.0), jnp.max(jnp.where(mask, d, 0.0))
+    out = (r, jnp.sum(d * w) / jnp.maximum(jnp.sum(w), 1.0), jnp.max(jnp.where(mask, d, 0.0)))
+    return out + (r_train,) if with_training_reward else out
+
+
+def cem(env, params, key, iters: int, pop: int, n_elite: int, std0: float = 0.5, std_min: float = 0.05):
+    """Cross-entropy search over normalised per-step plans c (n_steps, 3) in [-1, 1], maximising
+    the training return. One jitted program (a scan over iterations of a vmapped population).
+
+    Returns (best plan, its training return, per-iteration [best, elite-mean] returns (iters, 2)).
+    The first plan of every population is the current mean, the second the best so far."""
+    n = env.n_steps
+
+    def score(c):
+        _, _, _, rt = rollout(env, params, c, with_training_reward=True)
+        ret = jnp.sum(rt)
+        return jnp.where(jnp.isfinite(ret), ret, -jnp.inf)
+
+    def it(carry, k):
+        mu, std, best_c, best_r = carry
+        c = jnp.clip(mu + std * jax.random.normal(k, (pop, n, 3)), -1.0, 1.0)
+        c = c.at[0].set(mu).at[1].set(best_c)
+        ret = jax.vmap(score)(c)
+        top_r, top_i = jax.lax.top_k(ret, n_elite)
+        elite = c[top_i]
+        better = top_r[0] > best_r
+        best_c = jnp.where(better, elite[0], best_c)
+        best_r = jnp.where(better, top_r[0], best_r)
+        mu, std = elite.mean(0), elite.std(0) + std_min
+        return (mu, std, best_c, best_r), jnp.stack([best_r, jnp.mean(top_r)])
+
+    zero = jnp.zeros((n, 3), jnp.float32)
+    init = (zero, jnp.full((n, 3), std0, jnp.float32), zero, score(zero))
+    (_, _, best_c, best_r), hist = jax.lax.scan(it, init, jax.random.split(key, iters))
+    return best_c, best_r, hist
+
+
+def run_cem(task, ve, h, correction_m, n_steps, iters, pop, n_elite, seed=0):
+    """CEM on one plant; returns a row comparing the feedforward and the best plan found."""
+    env = TASKS[task](n_steps=n_steps, ve=ve, correction_m=correction_m)
+    base = env.make_params(filament.PLA(extrusion_speed=ve, h_conv=h))
+
+    @jax.jit
+    def go(key):
+        best_c, _best_r, hist = cem(env, base, key, iters, pop, n_elite)
+        zero = jnp.zeros_like(best_c)
+        ff = rollout(env, base, zero, with_training_reward=True)
+        best = rollout(env, base, best_c, with_training_reward=True)
+        return best_c, hist, ff, best
+
+    t0 = time.time()
+    best_c, hist, ff, best = jax.device_get(go(jax.random.PRNGKey(seed)))
+    wall = time.time() - t0
+
+    def summ(o):
+        r, dmean, dmax, rt = o
+        return {"reward_mean": float(np.mean(r)), "reward_final": float(r[-1]),
+                "train_return_per_step": float(np.mean(rt)),
+                "dev_mean_mm": 1e3 * float(dmean), "dev_max_mm": 1e3 * float(dmax)}
+
+    return {
+        "task": task, "ve_m_s": ve, "h_conv": float(h), "correction_m": correction_m,
+        "cem": {"iters": iters, "pop": pop, "elite": n_elite, "rollouts": iters * pop},
+        "feedforward": summ(ff), "best": summ(best), "best_plan_c": np.asarray(best_c).tolist(),
+        "history_best_elite_mean": np.asarray(hist).tolist(), "wall_s": wall,
+    }
 
 
 def run(task, ve, h_list, grid, n_random, correction_m, n_steps, seed=0):
@@ -98,11 +170,34 @@ def main(argv=None):
     ap.add_argument("--random", type=int, default=16, help="random per-step correction plans")
     ap.add_argument("--correction-m", type=float, default=0.002)
     ap.add_argument("--n-steps", type=int, default=10)
+    ap.add_argument("--cem-iters", type=int, default=0, help="CEM iterations (0: grid/random only)")
+    ap.add_argument("--cem-pop", type=int, default=128)
+    ap.add_argument("--cem-elite", type=int, default=16)
     ap.add_argument("--out", default="runs/bench/headroom.json")
     a = ap.parse_args(argv)
     enable_compilation_cache()
     allrows = []
     print(f"device {jax.devices()[0]}")
+    if a.cem_iters > 0:
+        if not 1 <= a.cem_elite <= a.cem_pop - 2:
+            raise SystemExit(f"--cem-elite must be in [1, cem-pop - 2], got {a.cem_elite}")
+        print(f"{'task':>13} {'ve':>4} {'h':>4} {'corr mm':>7} | {'ff R':>6} {'final':>6} {'train':>6} {'dev':>5} |"
+              f" {'CEM R':>6} {'final':>6} {'train':>6} {'dev':>5} | {'train gain':>10} {'wall s':>6}")
+        for ve in a.ve:
+            for h in a.h_conv:
+                row = run_cem(a.task, ve, h, a.correction_m, a.n_steps, a.cem_iters, a.cem_pop, a.cem_elite)
+                f, b = row["feedforward"], row["best"]
+                gain = b["train_return_per_step"] / f["train_return_per_step"] - 1
+                print(f"{a.task:>13} {1e3 * ve:4.0f} {h:4.0f} {1e3 * a.correction_m:7.1f} | {f['reward_mean']:6.3f} "
+                      f"{f['reward_final']:6.3f} {f['train_return_per_step']:6.3f} {f['dev_mean_mm']:5.2f} | "
+                      f"{b['reward_mean']:6.3f} {b['reward_final']:6.3f} {b['train_return_per_step']:6.3f} "
+                      f"{b['dev_mean_mm']:5.2f} | {gain:+10.1%} {row['wall_s']:6.1f}", flush=True)
+                allrows.append(row)
+        out = Path(a.out)
+        out.parent.mkdir(parents=True, exist_ok=True)
+        out.write_text(json.dumps({"device": str(jax.devices()[0]), "cem_rows": allrows}, indent=2))
+        print("wrote", out)
+        return
     hdr = f"{'ve mm/s':>7} {'h':>5} | {'ff R':>6} {'ff dev mm':>9} | {'const R':>7} {'gain':>6} | {'best R':>6} {'gain':>6} {'dev mm':>6}"
     for ve in a.ve:
         rows, wall, sc = run(a.task, ve, a.h_conv, a.grid, a.random, a.correction_m, a.n_steps)
