@@ -196,8 +196,32 @@ _solve.defvjp(_solve_fwd, _solve_bwd)
 
 
 def blocks(rows, weight):
-    """Blocks of rows^T diag(weight) rows for rows (r, N, b): diagonal (N, b, b) and upper
-    (N - 1, b, b) (body i with body i + 1). O(r N b^2), never the dense (N b)^2 product."""
+    """Blocks of rows^T diag(weight) rows for rows (r, N, b) whose nonzeros lie in at most two
+    neighbouring bodies (as `validate` guarantees): diagonal (N, b, b) and upper (N - 1, b, b)
+    (body i with body i + 1).
+
+    Each row's first nonzero body k (clamped to N - 2) is found in one pass over the rows, its
+    2 b entries of bodies k, k + 1 are gathered and the outer products scattered into blocks k,
+    k + 1: O(r b^2) arithmetic after an O(r N) scan, never the dense (N b)^2 product."""
+    r, n, b = rows.shape
+    w = jnp.asarray(weight, rows.dtype)
+    if n == 1:
+        return jnp.einsum("r,ri,rj->ij", w, rows[:, 0], rows[:, 0])[None], jnp.zeros((0, b, b), rows.dtype)
+    first = jnp.argmax(jnp.any(rows != 0, axis=-1), axis=1)  # 0 for all-zero rows (they add 0)
+    k = jnp.minimum(first, n - 2)
+    ja = jnp.take_along_axis(rows, k[:, None, None], axis=1)[:, 0]  # (r, b) body k
+    jb = jnp.take_along_axis(rows, (k + 1)[:, None, None], axis=1)[:, 0]  # (r, b) body k + 1
+    wa = w[:, None] * ja
+    aa = wa[:, :, None] * ja[:, None, :]
+    bb = (w[:, None] * jb)[:, :, None] * jb[:, None, :]
+    ab = wa[:, :, None] * jb[:, None, :]
+    diag = jax.ops.segment_sum(aa, k, num_segments=n) + jax.ops.segment_sum(bb, k + 1, num_segments=n)
+    upper = jax.ops.segment_sum(ab, k, num_segments=n - 1)
+    return diag, upper
+
+
+def blocks_dense(rows, weight):
+    """Reference for `blocks` (any rows): the same blocks by einsum over all N bodies, O(r N b^2)."""
     diag = jnp.einsum("r,rni,rnj->nij", weight, rows, rows)
     upper = jnp.einsum("r,rni,rnj->nij", weight, rows[:, :-1], rows[:, 1:])
     return diag, upper

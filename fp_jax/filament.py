@@ -36,6 +36,8 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from fp_jax import chain_solver
+
 G = 9.81  # m/s^2
 PARK_Z = 1.0  # m, where inactive segments wait, far above the bed and out of the camera's view
 
@@ -118,6 +120,7 @@ class SimConfig:
     solver_iterations: int = 1
     ls_iterations: int = 4
     bed_z: float | None = None  # bed surface height; default -nozzle radius (bead centre at z=0)
+    solver: str = "chain"  # "chain": fp_jax.chain_solver.step (block-tridiagonal, ~linear in N); "mjx": mjx.step
 
 
 def mjcf(cfg: SimConfig, pla: PLA = PLA()) -> str:
@@ -454,7 +457,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     weight = jnp.where(active, state.mass * pla.gravity, 0.0)
     xfrc = jnp.zeros((n + 1, 6)).at[1:, 2].set(-weight)
     d = state.data.replace(eq_active=eq_active, xfrc_applied=xfrc)
-    d = mjx.step(m, d)
+    d = chain_solver.physics_step(cfg.solver)(m, d)
 
     state = state.replace(data=d, rest_angle=rest, stiffness=k_new, hold_point=hold_world)
     s2, e2 = segment_ends(state, l / 2)
