@@ -5,7 +5,11 @@ over a fixed 6-command leaning line, for one environment and vmapped over a batc
 parameter sets (different extrusion speeds). Writes runs/bench/filament_bench.json.
 
     python -m benchmarks.filament_bench [--n 10 40 100 200] [--batch 8] [--total-substeps 2000]
-        [--variants default sparse cg nocontact] [--no-batch]
+        [--variants default sparse cg nocontact] [--no-batch] [--solver mjx chain]
+
+`--solver` times `SimConfig.solver` "mjx" (`mjx.step`: dense Newton Hessian and Cholesky) and/or
+"chain" (`fp_jax.chain_solver.step`: block-tridiagonal, cost ~linear in N); the table fits the
+exponent of cost per substep vs N for each solver.
 
 Variants change MuJoCo options of the same model, to see where the time goes (diagnostic; only
 `default` is the validated simulator): `sparse` (jacobian="sparse": sparse mass matrix; MJX's AUTO already
@@ -58,6 +62,8 @@ def build_variant(cfg: F.SimConfig, variant: str) -> F.Filament:
     sim = F.build(cfg)
     if variant == "default":
         return sim
+    if cfg.solver == "chain" and variant == "cg":
+        raise ValueError("variant 'cg' needs --solver mjx (chain_solver is Newton only)")
     m = F.mj_model(cfg)
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_REFSAFE)  # as F.build (refsafe is in _substep)
     VARIANTS[variant](m)
@@ -71,9 +77,9 @@ def _timed(fn, *args):
 
 
 def bench_one(n_segments: int, total_substeps: int, batch: int, repeats: int = 1,
-              variant: str = "default") -> dict:
+              variant: str = "default", solver: str = "chain") -> dict:
     substeps = max(1, total_substeps // N_COMMANDS)
-    cfg = F.SimConfig(n_segments=n_segments, segment_length=SEGMENT_LENGTH, substeps=substeps)
+    cfg = F.SimConfig(n_segments=n_segments, segment_length=SEGMENT_LENGTH, substeps=substeps, solver=solver)
     sim = build_variant(cfg, variant)
     cmds = jnp.asarray(commands(n_segments))
     start = jnp.zeros(2)
@@ -88,7 +94,7 @@ def bench_one(n_segments: int, total_substeps: int, batch: int, repeats: int = 1
     ves = np.linspace(0.5, 1.5, batch) * SPEED
     plas = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[F.PLA(extrusion_speed=float(v)) for v in ves])
 
-    res = {"n_segments": n_segments, "variant": variant, "substeps_per_command": substeps,
+    res = {"n_segments": n_segments, "variant": variant, "solver": solver, "substeps_per_command": substeps,
            "total_substeps": total, "batch": batch, "load_avg": list(os.getloadavg())}
     cases = [("single", single, pla1, 1)] + ([("batched", batched, plas, batch)] if batch > 1 else [])
     for name, fn, pla, b in cases:
@@ -107,19 +113,24 @@ def bench_one(n_segments: int, total_substeps: int, batch: int, repeats: int = 1
             "dt_exceeded": bool(np.any(out.dt_exceeded)),
             "finite": bool(np.all(np.isfinite(np.asarray(out.data.qpos)))),
         }
-        print(f"  N={n_segments:4d} {variant:9s} {name:8s} first {t_first:7.2f}s run {t_run:7.3f}s "
+        print(f"  N={n_segments:4d} {solver:5s} {variant:9s} {name:8s} first {t_first:7.2f}s run {t_run:7.3f}s "
               f"compile {t_first - t_run:7.2f}s  {b * total / t_run:9.0f} env-substeps/s", flush=True)
     return res
 
 
-def bench_stages(n_segments: int, repeats: int = 20, variant: str = "default") -> dict:
+def bench_stages(n_segments: int, repeats: int = 20, variant: str = "default", solver: str = "chain") -> dict:
     """Wall time of each stage of one `mjx.step` on a fully extruded strand of N segments (us):
-    position stage (kinematics, mass matrix, collision, constraint rows), collision alone,
-    velocity + acceleration, the constraint solver and the implicitfast integrator, and the whole
-    `F._substep` for comparison. Each stage is jitted on its own (a small compile each)."""
-    from mujoco.mjx._src import collision_driver, forward, solver
+    position stage (kinematics, mass matrix, collision, constraint rows), collision alone, the
+    dense constraint rows (make_constraint: efc_J is nefc x nv), velocity + acceleration, the
+    constraint solver and the implicitfast integrator; the chain solver's replacements (solve with
+    PCR and with the sequential scan, the Hessian blocks alone, implicit, whole step) and the whole
+    `F._substep` (with `solver`) for comparison. Each stage is jitted on its own."""
+    from mujoco.mjx._src import collision_driver, constraint, forward
+    from mujoco.mjx._src import solver as mjx_solver
 
-    cfg = F.SimConfig(n_segments=n_segments, segment_length=SEGMENT_LENGTH, substeps=1)
+    from fp_jax import chain_solver
+
+    cfg = F.SimConfig(n_segments=n_segments, segment_length=SEGMENT_LENGTH, substeps=1, solver=solver)
     sim = build_variant(cfg, variant)
     pla = F.PLA(extrusion_speed=SPEED)
     s = F.straight_strand(sim, pla, jnp.zeros(2), 1.2, n_segments, 150.0)
@@ -130,15 +141,27 @@ def bench_stages(n_segments: int, repeats: int = 20, variant: str = "default") -
         "collision": collision_driver.collision,
         "fwd_velocity+acceleration": lambda m, d: forward.fwd_acceleration(
             m, forward.fwd_actuation(m, forward.fwd_velocity(m, d))),
-        "solver": solver.solve,
+        "make_constraint": constraint.make_constraint,
+        "solver": mjx_solver.solve,
         "implicit": forward.implicit,
         "mjx.step": mjx.step,
+        "chain solve": chain_solver.solve,
+        "chain solve (scan)": lambda m, d: chain_solver.solve(m, d, "scan"),
+        "chain Hessian blocks": lambda m, d: chain_solver.blocks(
+            d._impl.efc_J.reshape(d._impl.efc_J.shape[0], -1, 3), d._impl.efc_D),
+        "chain implicit": chain_solver.implicit,
+        "chain_solver.step": chain_solver.step,
+        "chain_solver.step (scan)": lambda m, d: chain_solver.step(m, d, "scan"),
     }
-    out = {"n_segments": n_segments, "variant": variant, "nv": int(m.nv), "load_avg": list(os.getloadavg())}
-    d_in = {"fwd_position": d, "collision": d, "mjx.step": d}
+    out = {"n_segments": n_segments, "variant": variant, "solver": solver, "nv": int(m.nv),
+           "load_avg": list(os.getloadavg())}
     d_pos = jax.jit(forward.fwd_position)(m, d)
     d_acc = jax.jit(stages["fwd_velocity+acceleration"])(m, d_pos)
-    d_in.update({"fwd_velocity+acceleration": d_pos, "solver": d_acc, "implicit": jax.jit(solver.solve)(m, d_acc)})
+    d_sol = jax.jit(mjx_solver.solve)(m, d_acc)
+    d_in = {k: d for k in ("fwd_position", "collision", "mjx.step", "chain_solver.step", "chain_solver.step (scan)")}
+    d_in.update({k: d_acc for k in ("solver", "chain solve", "chain solve (scan)", "chain Hessian blocks")})
+    d_in.update({"make_constraint": d_pos, "fwd_velocity+acceleration": d_pos, "implicit": d_sol,
+                 "chain implicit": d_sol})
     out["nefc"] = int(d_pos._impl.efc_J.shape[0])
     for name, fn in stages.items():
         f = jax.jit(fn)
@@ -150,7 +173,7 @@ def bench_stages(n_segments: int, repeats: int = 20, variant: str = "default") -
     t_first, _ = _timed(sub, sim, pla, s)
     t = min(_timed(sub, sim, pla, s)[0] for _ in range(repeats))
     out["F._substep"] = {"us": 1e6 * t, "compile_s": t_first - t}
-    print(f"  N={n_segments} {variant} nv={out['nv']} nefc={out['nefc']}: " + ", ".join(
+    print(f"  N={n_segments} {solver} {variant} nv={out['nv']} nefc={out['nefc']}: " + ", ".join(
         f"{k} {v['us']:.0f} us" for k, v in out.items() if isinstance(v, dict)), flush=True)
     return out
 
@@ -177,24 +200,47 @@ def machine() -> dict:
     }
 
 
+def _key(r: dict) -> tuple:
+    return r.get("solver", "mjx"), r.get("variant", "default")
+
+
+def fit_exponents(results: list[dict]) -> dict:
+    """Least-squares slope of log(us per env-substep) vs log(N) per (solver, variant) and case:
+    cost ~ N^slope."""
+    out = {}
+    for key in dict.fromkeys(_key(r) for r in results):
+        rs = [r for r in results if _key(r) == key]
+        for case in ("single", "batched"):
+            pts = [(r["n_segments"], r[case]["us_per_env_substep"]) for r in rs if case in r]
+            if len(pts) >= 2:
+                n, t = np.log([p[0] for p in pts]), np.log([p[1] for p in pts])
+                out[f"{key[0]}/{key[1]}/{case}"] = float(np.polyfit(n, t, 1)[0])
+    return out
+
+
 def table(results: list[dict]) -> str:
     base = {}
     for r in results:
-        base.setdefault(r.get("variant", "default"), r)
-    rows = [("| variant | N | substeps | compile 1 env (s) | substeps/s 1 env | us/substep 1 env | compile batch (s) "
-             "| env-substeps/s batch | us/env-substep batch | cost/substep vs first N (1 env) | load avg |"),
-            "|---|---|---|---|---|---|---|---|---|---|---|"]
+        base.setdefault(_key(r), r)
+    rows = [("| solver | variant | N | substeps | compile 1 env (s) | substeps/s 1 env | us/substep 1 env "
+             "| compile batch (s) | env-substeps/s batch | us/env-substep batch | cost/substep vs first N (1 env) "
+             "| load avg |"),
+            "|---|---|---|---|---|---|---|---|---|---|---|---|"]
     nan = {"compile_s": float("nan"), "env_substeps_per_s": float("nan"), "us_per_env_substep": float("nan")}
     for r in results:
-        v = r.get("variant", "default")
+        solver, v = _key(r)
         s, b = r["single"], r.get("batched", nan)
-        b0 = base[v]
+        b0 = base[_key(r)]
         rel = s["us_per_env_substep"] / b0["single"]["us_per_env_substep"]
         rel_n = r["n_segments"] / b0["n_segments"]
-        rows.append(f"| {v} | {r['n_segments']} | {r['total_substeps']} | {s['compile_s']:.1f} | {s['substeps_per_s']:.0f} "
-                    f"| {s['us_per_env_substep']:.0f} | {b['compile_s']:.1f} | {b['env_substeps_per_s']:.0f} "
-                    f"| {b['us_per_env_substep']:.0f} | {rel:.2f}x (N ratio {rel_n:.0f}x) "
-                    f"| {r.get('load_avg', [float('nan')])[0]:.1f} |")
+        rows.append(f"| {solver} | {v} | {r['n_segments']} | {r['total_substeps']} | {s['compile_s']:.1f} "
+                    f"| {s['substeps_per_s']:.0f} | {s['us_per_env_substep']:.0f} | {b['compile_s']:.1f} "
+                    f"| {b['env_substeps_per_s']:.0f} | {b['us_per_env_substep']:.0f} "
+                    f"| {rel:.2f}x (N ratio {rel_n:.0f}x) | {r.get('load_avg', [float('nan')])[0]:.1f} |")
+    fits = fit_exponents(results)
+    if fits:
+        rows.append("")
+        rows.append("cost per substep ~ N^k (least squares over N): " + ", ".join(f"{k}: {v:.2f}" for k, v in fits.items()))
     return "\n".join(rows)
 
 
@@ -210,6 +256,8 @@ def main(argv=None):
     ap.add_argument("--variants", nargs="+", default=["default"], choices=sorted(VARIANTS),
                     help="MuJoCo option variants to time (diagnostic, see module docstring)")
     ap.add_argument("--no-batch", action="store_true", help="time 1 env only (no vmapped batch)")
+    ap.add_argument("--solver", nargs="+", default=["mjx", "chain"], choices=["mjx", "chain"],
+                    help="SimConfig.solver values to time: mjx.step vs fp_jax.chain_solver.step")
     ap.add_argument("--stages", action="store_true",
                     help="instead: time each stage of one mjx.step per N and variant (where the time goes)")
     ap.add_argument("--out", default="runs/bench/filament_bench.json")
@@ -222,7 +270,8 @@ def main(argv=None):
     if args.stages:
         for n in args.n:
             for variant in args.variants:
-                results.append(bench_stages(n, max(args.repeats, 5), variant))
+                for solver in args.solver:
+                    results.append(bench_stages(n, max(args.repeats, 5), variant, solver))
                 out.write_text(json.dumps({"machine": info, "stages": results}, indent=2))
         print("wrote", out)
         return
@@ -230,10 +279,15 @@ def main(argv=None):
         large = n >= args.large_n and args.total_substeps_large
         total = args.total_substeps_large if large else args.total_substeps
         for variant in args.variants:
-            results.append(bench_one(n, total, 1 if args.no_batch else args.batch, args.repeats, variant))
+            for solver in args.solver:
+                if solver == "chain" and variant == "cg":
+                    continue  # the chain solver is Newton only
+                results.append(bench_one(n, total, 1 if args.no_batch else args.batch, args.repeats, variant,
+                                         solver))
         # written after every N so a long run keeps what it measured
         out.write_text(json.dumps({"machine": info, "speed_m_s": SPEED, "segment_length_m": SEGMENT_LENGTH,
-                                   "n_commands": N_COMMANDS, "argv": vars(args), "results": results}, indent=2))
+                                   "n_commands": N_COMMANDS, "argv": vars(args), "results": results,
+                                   "cost_exponent_vs_n": fit_exponents(results)}, indent=2))
     print(table(results))
     print("wrote", out)
 

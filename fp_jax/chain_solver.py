@@ -203,7 +203,7 @@ def blocks(rows, weight):
     Each row's first nonzero body k (clamped to N - 2) is found in one pass over the rows, its
     2 b entries of bodies k, k + 1 are gathered and the outer products scattered into blocks k,
     k + 1: O(r b^2) arithmetic after an O(r N) scan, never the dense (N b)^2 product."""
-    r, n, b = rows.shape
+    _, n, b = rows.shape
     w = jnp.asarray(weight, rows.dtype)
     if n == 1:
         return jnp.einsum("r,ri,rj->ij", w, rows[:, 0], rows[:, 0])[None], jnp.zeros((0, b, b), rows.dtype)
@@ -261,7 +261,7 @@ def validate(m) -> None:
         raise ValueError("chain_solver: flex objects are not supported")
 
     def body_of_dof(dofs):
-        return set(int(x) for x in (np.asarray(dofs) // BLOCK + 1))
+        return {int(x) for x in (np.asarray(dofs) // BLOCK + 1)}
 
     def check_bodies(bodies, what):
         b = sorted(x for x in bodies if x != 0)
@@ -318,9 +318,7 @@ def _m_index(m) -> np.ndarray:
                 raise ValueError(f"chain_solver: mass matrix couples dofs {i} and {j} of different bodies")
             idx[i // BLOCK, i % BLOCK, j % BLOCK] = rowadr[i] + k
             idx[i // BLOCK, j % BLOCK, i % BLOCK] = rowadr[i] + k
-    if np.any(idx < 0):  # structurally zero entries of a block: point them at a zero
-        idx = np.where(idx < 0, -1, idx)
-    return idx
+    return idx  # -1: a structurally zero entry of a block
 
 
 def mass_blocks(m, d) -> jax.Array:
@@ -416,9 +414,8 @@ def implicit(m, d, method: str = "pcr"):
         if m.ntendon:
             t_d, t_u = blocks(_rows(d._impl.ten_J, nb), m.tendon_damping)
             diag, upper = diag + dt * t_d, upper + dt * t_u
-    if not m.opt.disableflags & (DisableBit.DAMPER | DisableBit.SPRING):
-        if m.opt._impl.has_fluid_params:
-            raise NotImplementedError("fluid drag not supported for implicitfast")
+    if not m.opt.disableflags & (DisableBit.DAMPER | DisableBit.SPRING) and m.opt._impl.has_fluid_params:
+        raise NotImplementedError("fluid drag not supported for implicitfast")
 
     qacc = d.qacc
     if has_deriv:
