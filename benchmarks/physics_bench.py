@@ -11,7 +11,7 @@ aggregate of `--procs` processes (one env each, `spawn`ed). The GPU part runs on
 
     python -m benchmarks.physics_bench [--n 10 40 100 200] [--cpu-batch 8] [--total-substeps 2000]
         [--gpu-batches 1 8 64 512 4096 8192] [--duration 5] [--procs 0 (= all cores)]
-        [--skip-mjx-cpu] [--skip-c] [--out runs/bench/physics.json]
+        [--solvers chain mjx] [--skip-mjx-cpu] [--skip-c] [--out runs/bench/physics.json]
 """
 
 from __future__ import annotations
@@ -34,10 +34,11 @@ from benchmarks.filament_bench import (
 )
 
 
-def _cfg(n_segments: int, substeps_per_command: int):
+def _cfg(n_segments: int, substeps_per_command: int, solver: str = "chain"):
     from fp_jax import filament as F
 
-    return F.SimConfig(n_segments=n_segments, segment_length=SEGMENT_LENGTH, substeps=substeps_per_command)
+    return F.SimConfig(n_segments=n_segments, segment_length=SEGMENT_LENGTH, substeps=substeps_per_command,
+                       solver=solver)
 
 
 # --- MJX -----------------------------------------------------------------------------------
@@ -49,8 +50,9 @@ def _timed(fn, *args):
     return time.perf_counter() - t0, out
 
 
-def bench_mjx(n_segments: int, total_substeps: int, batches: list[int], device) -> list[dict]:
-    """MJX print_path on `device` for batch sizes `batches` (0 = unbatched single env)."""
+def bench_mjx(n_segments: int, total_substeps: int, batches: list[int], device, solver: str = "chain") -> list[dict]:
+    """MJX print_path on `device` for batch sizes `batches` (0 = unbatched single env), with the
+    constraint solve of `solver` ("chain": fp_jax.chain_solver, "mjx": mjx.step)."""
     import jax
     import jax.numpy as jnp
 
@@ -58,7 +60,8 @@ def bench_mjx(n_segments: int, total_substeps: int, batches: list[int], device) 
 
     ks = max(1, total_substeps // N_COMMANDS)
     total = ks * N_COMMANDS
-    sim = jax.device_put(F.build(_cfg(n_segments, ks)), device)
+    sim = jax.device_put(F.build(_cfg(n_segments, ks, solver)), device)
+    backend = f"mjx-{device.platform}" + ("" if solver == "mjx" else f"-{solver}")
     cmds = jax.device_put(jnp.asarray(commands(n_segments)), device)
     start = jnp.zeros(2)
 
@@ -80,12 +83,12 @@ def bench_mjx(n_segments: int, total_substeps: int, batches: list[int], device) 
             t_run, res = _timed(fn, sim, pla, cmds)
         except Exception as e:  # noqa: BLE001 - e.g. out of device memory at a large batch: record, go on
             msg = f"{type(e).__name__}: {str(e).splitlines()[0][:300]}"
-            print(f"  mjx-{device.platform} N={n_segments} batch={b} failed: {msg}", flush=True)
-            out.append({"backend": f"mjx-{device.platform}", "n_segments": n_segments, "batch": b, "error": msg})
+            print(f"  {backend} N={n_segments} batch={b} failed: {msg}", flush=True)
+            out.append({"backend": backend, "n_segments": n_segments, "batch": b, "error": msg})
             continue
         envs = max(b, 1)
         r = {
-            "backend": f"mjx-{device.platform}", "n_segments": n_segments, "batch": b, "total_substeps": total,
+            "backend": backend, "n_segments": n_segments, "batch": b, "total_substeps": total,
             "first_call_s": t_first, "run_s": t_run, "compile_s": t_first - t_run,
             "substeps_per_s": total / t_run, "env_substeps_per_s": envs * total / t_run,
             "finite": bool(np.all(np.isfinite(np.asarray(res.data.qpos)))),
@@ -183,6 +186,8 @@ def main(argv=None):
                     help="C substeps per command (default: total-substeps / 6, the MJX workload)")
     ap.add_argument("--duration", type=float, default=5.0, help="seconds per C measurement")
     ap.add_argument("--procs", type=int, default=0, help="C processes for the all-cores run (0: os.cpu_count())")
+    ap.add_argument("--solvers", nargs="+", default=["chain", "mjx"], choices=["chain", "mjx"],
+                    help="MJX constraint solves to compare (fp_jax.chain_solver vs mjx.step)")
     ap.add_argument("--skip-mjx-cpu", action="store_true")
     ap.add_argument("--skip-c", action="store_true")
     ap.add_argument("--out", default="runs/bench/physics.json")
@@ -214,10 +219,12 @@ def main(argv=None):
             save()
         if not args.skip_mjx_cpu and n in (args.mjx_cpu_n or args.n):
             cpu = jax.devices("cpu")[0]
-            results += bench_mjx(n, args.total_substeps, [0] + ([args.cpu_batch] if args.cpu_batch > 0 else []), cpu)
-            save()
-        if gpus:
-            results += bench_mjx(n, args.total_substeps, args.gpu_batches, gpus[0])
+            for solver in args.solvers:
+                batches = [0] + ([args.cpu_batch] if args.cpu_batch > 0 else [])
+                results += bench_mjx(n, args.total_substeps, batches, cpu, solver)
+                save()
+        for solver in args.solvers if gpus else []:
+            results += bench_mjx(n, args.total_substeps, args.gpu_batches, gpus[0], solver)
             save()
     if not gpus:
         skipped.append("mjx-gpu: no GPU visible to JAX")
