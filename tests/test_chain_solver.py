@@ -168,8 +168,7 @@ def test_non_chain_models_raise():
 
 
 def _sims():
-    cfg = F.SimConfig(n_segments=N, segment_length=L_SEG, substeps=SUBSTEPS)
-    assert cfg.solver == "chain"  # the default
+    cfg = F.SimConfig(n_segments=N, segment_length=L_SEG, substeps=SUBSTEPS, solver="chain")
     return F.build(cfg), F.build(dataclasses.replace(cfg, solver="mjx"))
 
 
