@@ -120,7 +120,7 @@ class SimConfig:
     solver_iterations: int = 1
     ls_iterations: int = 4
     bed_z: float | None = None  # bed surface height; default -nozzle radius (bead centre at z=0)
-    solver: str = "mjx"  # "mjx": mjx.step; "chain": fp_jax.chain_solver.step (block-tridiagonal, ~linear in N)
+    solver: str = "chain"  # "mjx": mjx.step; "chain": fp_jax.chain_solver.step (block-tridiagonal, ~linear in N)
 
 
 def mjcf(cfg: SimConfig, pla: PLA = PLA()) -> str:
