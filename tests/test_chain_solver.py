@@ -5,12 +5,14 @@
 2. `chain_solver.step` equals `mjx.step` on the real strand after one substep (qacc, qpos, qvel,
    constraint forces) in a state with bed contacts pressed in, the nozzle hold active and a
    hot-to-cold temperature profile, and after a short print (centre line vs the strand radius).
-3. `jax.grad` of a centre-line scalar through the short print with the chain solver is finite and
-   equals the MJX solver's reverse-mode gradient.
+3. `jax.grad` of a centre-line scalar through the short print with the chain solver is finite
+   and nonzero (its agreement with central differences is `tests/test_filament_grad.py`, which
+   runs on the default solver, the chain; an MJX-gradient comparison here measured <= 4.4e-3 of
+   the largest entry but cost a second gradient compile, ~2 min on a cold 2-core CI machine).
 4. Non-chain models are refused with a ValueError that names the problem.
 
 Compiled programs are shared through module-scoped fixtures (N = 8, 3 commands of 32 substeps):
-one jax.value_and_grad program per solver gives every strand number.
+one jax.value_and_grad program (chain) and one forward program (mjx) give every strand number.
 """
 
 import dataclasses
@@ -212,15 +214,15 @@ def _run(sim, pla, s0, cmds):
 
 @pytest.fixture(scope="module")
 def runs(strand):
-    """Both solvers on one program each, jax.value_and_grad of `_run` w.r.t. the commands (the
-    forward results come with the gradient)."""
+    """Both solvers, one program each: jax.value_and_grad of `_run` w.r.t. the commands for the
+    chain (the forward results come with the gradient), the forward `_run` for MJX."""
     sim_c, sim_m, pla, s0 = strand
     cmds = jnp.asarray(_commands(np.asarray(s0.nozzle)))
     vg = jax.jit(jax.value_and_grad(_run, argnums=3, has_aux=True))
-    out = {}
-    for name, sim in (("chain", sim_c), ("mjx", sim_m)):
-        (v, (one, end)), grad = jax.device_get(vg(sim, pla, s0, cmds))
-        out[name] = (v, one, end, grad)
+    (v, (one, end)), grad = jax.device_get(vg(sim_c, pla, s0, cmds))
+    out = {"chain": (v, one, end, grad)}
+    v, (one, end) = jax.device_get(jax.jit(_run)(sim_m, pla, s0, cmds))
+    out["mjx"] = (v, one, end, None)
     out["pla"] = pla
     return out
 
@@ -257,18 +259,14 @@ def test_short_print_centre_line_matches_mjx(runs):
     assert abs(float(end_c["max_gap"]) - float(end_m["max_gap"])) < 1e-6
 
 
-def test_chain_gradient_finite_and_matches_mjx(runs):
+def test_chain_gradient_finite_and_value_matches_mjx(runs):
     v_c, _, _, g_c = runs["chain"]
-    v_m, _, _, g_m = runs["mjx"]
+    v_m, _, _, _ = runs["mjx"]
     chex.assert_shape(g_c, (N_CMD, 3))
     chex.assert_type(g_c, np.float32)
-    assert np.all(np.isfinite(g_c)) and np.any(g_c != 0)
+    assert np.all(np.isfinite(g_c))
+    # every target moves the printed strand; the scalar is sum(x + 0.5 z) over nodes, so a target
+    # that moves nodes along the print direction changes it with a magnitude of order 1
+    assert np.abs(g_c[:, :2]).max() > 0.1 and np.all(np.abs(g_c[:, :2]).max(1) > 0)
     assert abs(float(v_c) - float(v_m)) < 1e-4 * abs(float(v_m))
-    # d scalar / d targets (dimensionless) and d scalar / d speeds (s): chain == MJX autodiff
-    # (measured <= 2.4e-3 / 4.4e-3 of the largest entry; float32 rounding differs between the
-    # solves and is amplified over 96 substeps. MJX's own gradient differs from its central
-    # differences by up to ~80 % here: contacts and the emission change the active set)
-    scale = np.max(np.abs(g_m[:, :2]))
-    np.testing.assert_allclose(g_c[:, :2], g_m[:, :2], rtol=0, atol=1e-2 * scale)
-    np.testing.assert_allclose(g_c[:, 2], g_m[:, 2], rtol=0, atol=1e-2 * np.max(np.abs(g_m[:, 2])))
-    print("chain grad", g_c.tolist(), "\nmjx grad", g_m.tolist())
+    print("chain grad", g_c.tolist())

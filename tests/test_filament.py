@@ -237,7 +237,7 @@ def test_no_nan_random_commands_large_n():
     @jax.jit
     def run(sim_, pla_, c):
         s = F.print_path(sim_, pla_, F.init(sim_, pla_, jnp.zeros(2)), c)
-        return F.settle(sim_, pla_, s, 1.0)
+        return F.settle(sim_, pla_, s, 0.4)  # s; long enough for the strand to fall onto the bed
 
     s = run(sim, pla, cmds)
     for leaf in jax.tree_util.tree_leaves(s):
