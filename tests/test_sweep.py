@@ -156,10 +156,16 @@ def test_bad_inputs_name_the_problem(toy):
 # ------------------------------------------------------------------ sharded over 4 host CPU devices
 
 
+def _cpu_devices_env(n: int) -> dict:
+    """Environment for a subprocess that forces n host CPU devices (keeping other XLA flags)."""
+    flags = (os.environ.get("XLA_FLAGS", "") + f" --xla_force_host_platform_device_count={n}").strip()
+    return dict(os.environ, XLA_FLAGS=flags, JAX_PLATFORMS="cpu")
+
+
 @pytest.fixture(scope="module")
 def sharded_vs_unsharded(tmp_path_factory):
     out = tmp_path_factory.mktemp("sweep") / "out.npz"
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=4").strip(), JAX_PLATFORMS="cpu")
+    env = _cpu_devices_env(4)
     proc = subprocess.run([sys.executable, str(HERE / "_sweep_sharded_check.py"), str(out)], env=env,
                           capture_output=True, text=True, timeout=900, check=False)
     assert proc.returncode == 0, proc.stderr[-4000:]
@@ -207,7 +213,7 @@ def two_processes(tmp_path_factory):
     with socket.socket() as s:
         s.bind(("127.0.0.1", 0))
         port = s.getsockname()[1]
-    env = dict(os.environ, XLA_FLAGS=(os.environ.get("XLA_FLAGS", "") + " --xla_force_host_platform_device_count=2").strip(), JAX_PLATFORMS="cpu")
+    env = _cpu_devices_env(2)
     procs = [subprocess.Popen([sys.executable, str(HERE / "_sweep_sharded_check.py"), str(out), f"127.0.0.1:{port}",
                                "2", str(i)], env=env, stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
              for i in range(2)]

@@ -112,6 +112,11 @@ def _clean_command(command: str) -> str:
     return cmd
 
 
+def _is_ok(low: str) -> bool:
+    """Is the stripped, lower-cased reply line an acknowledgement (``ok``, ``ok T:...``)?"""
+    return low == "ok" or (low.startswith("ok") and low[2] in " \t:")
+
+
 class GcodeConnection:
     """Host side of the numbered, checksummed G-code line protocol (one line in flight).
 
@@ -236,7 +241,7 @@ class GcodeConnection:
         """
         deadline = time.monotonic() + wait_s
         while (raw := self._readline(deadline)) is not None:
-            if raw.strip().lower().startswith(b"ok"):
+            if _is_ok(raw.decode("ascii", "replace").strip().lower()):
                 return
 
     def _drain_quiet(self, limit_s: float) -> None:
@@ -290,7 +295,7 @@ class GcodeConnection:
             if not text:
                 continue
             low = text.lower()
-            if low == "ok" or (low.startswith("ok") and low[2] in " \t:"):
+            if _is_ok(low):
                 if swallow:
                     swallow -= 1
                     if pending_resend is not None:
