@@ -2,20 +2,29 @@
 
 For a model whose N bodies are each a child of the world with 3 dofs (dof k belongs to body k // 3)
 and whose couplings (equality constraints, contacts, tendons) join a body only to the world, itself
-or a neighbour, every matrix MJX factorises in a Newton step with `implicitfast` is
-block-tridiagonal with 3x3 blocks:
+or a neighbour, every constraint row and every tendon row touches at most two neighbouring bodies,
+and every matrix MJX factorises in a Newton step with `implicitfast` is block-tridiagonal with 3x3
+blocks: the Newton Hessian H = M + J^T diag(D * active) J and qm = M - dt * qDeriv.
 
-* the Newton Hessian H = M + J^T diag(D * active) J (`solver._update_gradient`), and
-* qm = M - dt * qDeriv (`forward.implicit`).
+MJX (3.17) builds J densely (nefc x nv, one `support.jac` over all bodies per row), multiplies with
+it densely (J x, J^T f, ten_J^T f, ten_J^T A ten_J), and factorises H and qm densely (nv^3). `step`
+runs MJX's own pipeline where it is already linear (kinematics, com, crb, sparse factor_m,
+collision, com_vel, rne, actuation, line search, constraint update, warm start, `_advance`) and
+replaces the rest:
 
-MJX (3.17) builds both densely (nefc nv^2) and factorises them densely (nv^3). `step` runs MJX's
-own pipeline (`fwd_position`, sensors, `fwd_velocity`, `fwd_actuation`, `fwd_acceleration`,
-`_linesearch`, `_update_constraint`, the warm start of `solver.solve`, `_advance`) and replaces
-only those two dense factorisations by a block assembly straight from J reshaped (nefc, N, 3) and a
-block-tridiagonal solve (parallel cyclic reduction: ceil(log2 N) levels of batched 3x3 Cholesky
-solves, plain jnp ops, reverse-differentiable). With `iterations == 1` the final gradient update
-of MJX's solver body (a full Hessian build and factorisation whose result is never read) is
-skipped. Same physics, same float32 arithmetic up to rounding.
+* `Rows`: J as (nefc, 2, 3) values + a static first-body index derived on the host from the
+  model (`layout`: which connect / contact / tendon made the row, in MJX's row order); J x is a
+  gather and a 6-term dot, J^T f a segment_sum. `make_constraint` builds the rows directly
+  (connect equalities, frictionless and condim-3 pyramidal contacts, MJX's impedance / aref / D
+  math and masking of inactive rows); `tendon`, `tendon_armature`, `passive`, `xfrc_accumulate`
+  do the same for fixed tendons and applied forces. MJX's solver functions run with a `Rows`
+  standing in for efc_J (it supports `@` and `.T @`).
+* The Hessian and qm are assembled in blocks and solved block-tridiagonally (parallel cyclic
+  reduction: ceil(log2 N) levels of batched 3x3 Cholesky solves, reverse-differentiable). With
+  `iterations == 1` the unused final gradient update of MJX's solver body is skipped.
+
+Same physics, same float32 arithmetic up to rounding. d._impl.efc_J and d._impl.ten_J are passed
+through unchanged (never materialised in the step); `Rows.dense` rebuilds them for checks.
 """
 
 from __future__ import annotations
@@ -26,8 +35,9 @@ import jax
 import jax.numpy as jnp
 import mujoco
 import numpy as np
+from flax import struct
 from mujoco import mjx
-from mujoco.mjx._src import collision_driver, forward, math, sensor, solver, support
+from mujoco.mjx._src import collision_driver, constraint, forward, math, smooth, solver, support
 from mujoco.mjx._src.types import (
     ConeType,
     DisableBit,
@@ -195,29 +205,117 @@ def _solve_bwd(method, res, x_bar):
 _solve.defvjp(_solve_fwd, _solve_bwd)
 
 
-def blocks(rows, weight):
-    """Blocks of rows^T diag(weight) rows for rows (r, N, b) whose nonzeros lie in at most two
-    neighbouring bodies (as `validate` guarantees): diagonal (N, b, b) and upper (N - 1, b, b)
-    (body i with body i + 1).
+# ----------------------------------------------------------------------------------------------
+# compressed rows: every row touches at most two neighbouring bodies
+# ----------------------------------------------------------------------------------------------
 
-    Each row's first nonzero body k (clamped to N - 2) is found in one pass over the rows, its
-    2 b entries of bodies k, k + 1 are gathered and the outer products scattered into blocks k,
-    k + 1: O(r b^2) arithmetic after an O(r N) scan, never the dense (N b)^2 product."""
+
+@struct.dataclass
+class Rows:
+    """Compressed rows of a (r, nv) matrix whose nonzeros lie in two neighbouring bodies.
+
+    vals: (r, 2, 3) entries of row q in the 3 dofs of bodies first[q] and first[q] + 1 (chain
+    body indices: MuJoCo body id - 1). first: static (r,) ints in [0, N - 2], known on the host
+    from the model (which equality / contact / tendon made the row), never from the values.
+    Matvecs are a gather and a 6-term dot (`dot`) and a segment_sum (`tdot`): O(r), not O(r nv).
+    `@` and `.T @` work like the dense matrix, so MJX's solver code can use a Rows as efc_J.
+    """
+
+    vals: jax.Array
+    first: tuple = struct.field(pytree_node=False)
+    nv: int = struct.field(pytree_node=False)
+
+    @property
+    def shape(self):
+        return (len(self.first), self.nv)
+
+    @property
+    def size(self):
+        return len(self.first) * self.nv
+
+    def _idx(self):
+        return np.asarray(self.first, np.int32).reshape(-1)
+
+    def dot(self, x):
+        """J x for x (nv,): (r,)."""
+        k = self._idx()
+        xb = x.reshape(self.nv // BLOCK, BLOCK)
+        return jnp.sum(self.vals[:, 0] * xb[k], -1) + jnp.sum(self.vals[:, 1] * xb[k + 1], -1)
+
+    def tdot(self, f):
+        """J^T f for f (r,): (nv,)."""
+        k, nb = self._idx(), self.nv // BLOCK
+        seg = np.concatenate([k, k + 1])
+        contrib = jnp.concatenate([self.vals[:, 0] * f[:, None], self.vals[:, 1] * f[:, None]])
+        return jax.ops.segment_sum(contrib, seg, num_segments=nb).reshape(-1)
+
+    def dense(self):
+        """The (r, nv) matrix (for tests and API compatibility; O(r nv))."""
+        r, nb = len(self.first), self.nv // BLOCK
+        out = jnp.zeros((r, nb, BLOCK), self.vals.dtype)
+        q, k = np.arange(r), self._idx()
+        out = out.at[q, k].add(self.vals[:, 0]).at[q, k + 1].add(self.vals[:, 1])
+        return out.reshape(r, self.nv)
+
+    def blocks(self, weight):
+        """Blocks of J^T diag(weight) J: diagonal (N, 3, 3) and upper (N - 1, 3, 3)."""
+        return _blocks_compact(self.vals, self._idx(), weight, self.nv // BLOCK)
+
+    def __matmul__(self, x):
+        return self.dot(x)
+
+    @property
+    def T(self):  # noqa: N802  (MJX writes efc_J.T @ force)
+        return _RowsT(self)
+
+
+class _RowsT:
+    """`rows.T`, only for `rows.T @ f` (MJX's `_update_constraint`)."""
+
+    def __init__(self, rows):
+        self.rows = rows
+
+    def __matmul__(self, f):
+        return self.rows.tdot(f)
+
+
+def _blocks_compact(vals, first, weight, nb):
+    w = jnp.asarray(weight, vals.dtype)
+    ja, jb = vals[:, 0], vals[:, 1]
+    wa = w[:, None] * ja
+    aa = wa[:, :, None] * ja[:, None, :]
+    bb = (w[:, None] * jb)[:, :, None] * jb[:, None, :]
+    ab = wa[:, :, None] * jb[:, None, :]
+    seg = np.concatenate([first, first + 1]) if isinstance(first, np.ndarray) else jnp.concatenate([first, first + 1])
+    diag = jax.ops.segment_sum(jnp.concatenate([aa, bb]), seg, num_segments=nb)
+    upper = jax.ops.segment_sum(ab, first, num_segments=nb - 1)
+    return diag, upper
+
+
+def compress(dense, first) -> Rows:
+    """Rows from a dense (r, nv) matrix and its static first-body index (a gather, O(r))."""
+    first = np.asarray(first, np.int32).reshape(-1)
+    nb = dense.shape[1] // BLOCK
+    x = dense.reshape(dense.shape[0], nb, BLOCK)
+    q = np.arange(dense.shape[0])
+    vals = jnp.stack([x[q, first], x[q, first + 1]], 1)
+    return Rows(vals=vals, first=tuple(int(v) for v in first), nv=int(dense.shape[1]))
+
+
+def blocks(rows, weight):
+    """Blocks of rows^T diag(weight) rows for dense rows (r, N, b) whose nonzeros lie in at most
+    two neighbouring bodies: diagonal (N, b, b) and upper (N - 1, b, b) (body i with i + 1).
+    Finds each row's first nonzero body from the values (an O(r N) pass; the step itself uses
+    `Rows`, whose index is static)."""
     _, n, b = rows.shape
     w = jnp.asarray(weight, rows.dtype)
     if n == 1:
         return jnp.einsum("r,ri,rj->ij", w, rows[:, 0], rows[:, 0])[None], jnp.zeros((0, b, b), rows.dtype)
     first = jnp.argmax(jnp.any(rows != 0, axis=-1), axis=1)  # 0 for all-zero rows (they add 0)
     k = jnp.minimum(first, n - 2)
-    ja = jnp.take_along_axis(rows, k[:, None, None], axis=1)[:, 0]  # (r, b) body k
-    jb = jnp.take_along_axis(rows, (k + 1)[:, None, None], axis=1)[:, 0]  # (r, b) body k + 1
-    wa = w[:, None] * ja
-    aa = wa[:, :, None] * ja[:, None, :]
-    bb = (w[:, None] * jb)[:, :, None] * jb[:, None, :]
-    ab = wa[:, :, None] * jb[:, None, :]
-    diag = jax.ops.segment_sum(aa, k, num_segments=n) + jax.ops.segment_sum(bb, k + 1, num_segments=n)
-    upper = jax.ops.segment_sum(ab, k, num_segments=n - 1)
-    return diag, upper
+    ja = jnp.take_along_axis(rows, k[:, None, None], axis=1)[:, 0]
+    jb = jnp.take_along_axis(rows, (k + 1)[:, None, None], axis=1)[:, 0]
+    return _blocks_compact(jnp.stack([ja, jb], 1), k, w, n)
 
 
 def blocks_dense(rows, weight):
@@ -228,18 +326,29 @@ def blocks_dense(rows, weight):
 
 
 # ----------------------------------------------------------------------------------------------
-# host-side validation of the chain structure
+# host-side validation and row layout
 # ----------------------------------------------------------------------------------------------
+
+
+def _numeric(m, name):
+    return collision_driver._numeric(m, name)
 
 
 def validate(m) -> None:
     """Raise ValueError naming the problem unless `m` (an mjx.Model or MjModel) is a chain of
-    3-dof world-child bodies with only neighbour couplings, implicitfast, Newton, pyramidal cone.
+    >= 2 world-child bodies of 3 slide/hinge dofs with only neighbour couplings, implicitfast,
+    Newton, pyramidal cone, whose constraint rows are all of a type `make_constraint` builds
+    (connect equalities by body, frictionless and condim-3 contacts), fixed tendons only, no
+    sensors, gravity compensation, fluid forces or tendon actuators.
     Host-side: reads static numpy fields only, so it runs once per trace inside jit."""
+    if isinstance(m, mujoco.MjModel):
+        m = mjx.put_model(m)
     nv = int(m.nv)
     if nv == 0 or nv % BLOCK:
         raise ValueError(f"chain_solver: nv must be a positive multiple of {BLOCK}, got nv={nv}")
     nb = nv // BLOCK
+    if nb < 2:
+        raise ValueError(f"chain_solver: needs at least 2 bodies (nv >= 6), got nv={nv}")
     if int(m.nbody) != nb + 1:
         raise ValueError(f"chain_solver: expected nv/3 = {nb} bodies besides the world, got {int(m.nbody) - 1}")
     if np.any(np.asarray(m.body_parentid)[1:] != 0):
@@ -259,6 +368,18 @@ def validate(m) -> None:
         raise ValueError(f"chain_solver: cone must be pyramidal, got {ConeType(m.opt.cone).name}")
     if int(getattr(m, "nflex", 0)):
         raise ValueError("chain_solver: flex objects are not supported")
+    if int(m.nsensor):
+        raise ValueError("chain_solver: sensors are not supported (they may read the dense efc_J / ten_J)")
+    if m.flg_gravcomp:
+        raise ValueError("chain_solver: gravity compensation is not supported")
+    if m.opt._impl.has_fluid_params:
+        raise ValueError("chain_solver: fluid forces are not supported")
+    flags = int(m.opt.disableflags)
+    if not flags & DisableBit.FRICTIONLOSS and (
+            np.any(m._impl.dof_hasfrictionloss) or np.any(m._impl.tendon_hasfrictionloss)):
+        raise ValueError("chain_solver: constraint rows of type friction loss (dof or tendon) are not supported")
+    if not flags & DisableBit.LIMIT and (np.any(np.asarray(m.jnt_limited)) or np.any(np.asarray(m.tendon_limited))):
+        raise ValueError("chain_solver: constraint rows of type joint/tendon limit are not supported")
 
     def body_of_dof(dofs):
         return {int(x) for x in (np.asarray(dofs) // BLOCK + 1)}
@@ -268,16 +389,15 @@ def validate(m) -> None:
         if b and b[-1] - b[0] > 1:
             raise ValueError(f"chain_solver: {what} couples non-neighbour bodies {b}")
 
-    jnt_body = np.asarray(m.jnt_bodyid)
     for i, (t, o1, o2) in enumerate(zip(np.asarray(m.eq_type), np.asarray(m.eq_obj1id), np.asarray(m.eq_obj2id))):
-        if t in (EqType.CONNECT, EqType.WELD):
-            if int(np.asarray(m.eq_objtype)[i]) != int(mujoco.mjtObj.mjOBJ_BODY):
-                raise ValueError(f"chain_solver: equality {i} must be defined by bodies, not sites")
-            check_bodies({int(o1), int(o2)}, f"equality {i}")
-        elif t == EqType.JOINT:
-            check_bodies({int(jnt_body[o1])} | ({int(jnt_body[o2])} if o2 >= 0 else set()), f"equality {i}")
-        else:
-            raise ValueError(f"chain_solver: equality {i} of type {EqType(t).name} is not supported")
+        if flags & DisableBit.EQUALITY:
+            break
+        if t != EqType.CONNECT:
+            raise ValueError(f"chain_solver: constraint rows of equality {i} of type {EqType(t).name} are not "
+                             "supported (only CONNECT)")
+        if int(np.asarray(m.eq_objtype)[i]) != int(mujoco.mjtObj.mjOBJ_BODY):
+            raise ValueError(f"chain_solver: equality {i} must be defined by bodies, not sites")
+        check_bodies({int(o1), int(o2)}, f"equality {i}")
 
     wt, wo = np.asarray(m.wrap_type), np.asarray(m.wrap_objid)
     jnt_dof = np.asarray(m.jnt_dofadr)
@@ -285,25 +405,124 @@ def validate(m) -> None:
         adr, num = int(m.tendon_adr[t]), int(m.tendon_num[t])
         if np.any(wt[adr : adr + num] != WrapType.JOINT):
             raise ValueError(f"chain_solver: tendon {t} is not a fixed tendon")
+        if len(set(wo[adr : adr + num].tolist())) != num:
+            raise ValueError(f"chain_solver: fixed tendon {t} names a joint twice")
         check_bodies(body_of_dof(jnt_dof[wo[adr : adr + num]]), f"tendon {t}")
 
     for a in range(int(m.nu)):
         trn = int(m.actuator_trntype[a])
-        if trn in (TrnType.JOINT, TrnType.JOINTINPARENT):
-            continue
-        if trn == TrnType.TENDON:
-            continue  # tendons are checked above
-        raise ValueError(f"chain_solver: actuator {a} has transmission {TrnType(trn).name}; only joint/tendon")
+        if trn not in (TrnType.JOINT, TrnType.JOINTINPARENT):
+            raise ValueError(f"chain_solver: actuator {a} has transmission {TrnType(trn).name}; only joint")
 
-    gbody = np.asarray(m.geom_bodyid)
-    if not m.opt.disableflags & DisableBit.CONTACT:
+    if not flags & DisableBit.CONTACT and not flags & DisableBit.CONSTRAINT:
+        if _numeric(m, "max_geom_pairs") > -1 or _numeric(m, "max_contact_points") > -1:
+            raise ValueError("chain_solver: max_geom_pairs / max_contact_points are not supported "
+                             "(contacts must map to bodies statically)")
+        gbody = np.asarray(m.geom_bodyid)
         for g1, g2, _ in collision_driver.geom_pairs(m):
             check_bodies({int(gbody[g1]), int(gbody[g2])}, f"contact of geoms {g1} and {g2}")
+        bad = sorted({int(c) for c in collision_driver.make_condim(m)} - {1, 3})
+        if bad:
+            raise ValueError(f"chain_solver: constraint rows of contacts with condim {bad} are not supported "
+                             "(only 1 and 3)")
+
+
+def _contact_geoms(m) -> np.ndarray:
+    """(ncon, 2) geom ids of MJX's contacts in `collision_driver.collision`'s order (host)."""
+    if m.opt.disableflags & DisableBit.CONTACT:
+        return np.zeros((0, 2), int)
+    by_dim = {}
+    for key, ids in collision_driver._geom_groups(m).items():
+        ncon = collision_driver._COLLISION_FUNC[key.types].ncon
+        by_dim.setdefault(key.condim, []).append(np.repeat(np.asarray(ids, int)[:, :2], ncon, axis=0))
+    if not by_dim:
+        return np.zeros((0, 2), int)
+    return np.concatenate([g for k in sorted(by_dim) for g in by_dim[k]])
+
+
+def _slots(b1, b2, nb):
+    """First chain body k of rows between MuJoCo bodies b1, b2 (0 = world) and (r, 2) one-hot
+    slot weights of each body (zero for the world). Host-side numpy."""
+    c1, c2 = np.asarray(b1, np.int64) - 1, np.asarray(b2, np.int64) - 1
+    big = 1 << 40
+    lo = np.minimum(np.where(c1 >= 0, c1, big), np.where(c2 >= 0, c2, big))
+    k = np.where(lo == big, 0, np.minimum(lo, nb - 2))
+    oh1 = (c1[:, None] - k[:, None] == np.arange(2)[None]) & (c1[:, None] >= 0)
+    oh2 = (c2[:, None] - k[:, None] == np.arange(2)[None]) & (c2[:, None] >= 0)
+    return k, oh1.astype(np.float32), oh2.astype(np.float32)
+
+
+def layout(m) -> dict:
+    """Static row layout of the model (host): for connect equalities and contacts, the MuJoCo
+    bodies of each object and the first chain body of each efc row, in MJX's row order
+    (`constraint.make_constraint`: connect rows, then frictionless contacts, then condim-3
+    pyramids), and the same for the fixed tendons' rows of ten_J."""
+    nb = m.nv // BLOCK
+    out = {"first": [], "nb": nb}
+    flags = int(m.opt.disableflags)
+    eq = np.nonzero(np.asarray(m.eq_type) == EqType.CONNECT)[0]
+    if flags & (DisableBit.EQUALITY | DisableBit.CONSTRAINT):
+        eq = eq[:0]
+    b1, b2 = np.asarray(m.eq_obj1id)[eq], np.asarray(m.eq_obj2id)[eq]
+    k, oh1, oh2 = _slots(b1, b2, nb)
+    out["connect"] = {"eq": eq, "b1": b1, "b2": b2, "oh1": oh1, "oh2": oh2}
+    out["first"].append(np.repeat(k, 3))
+    geoms = _contact_geoms(m) if not flags & DisableBit.CONSTRAINT else np.zeros((0, 2), int)
+    dims = collision_driver.make_condim(m) if geoms.size else np.zeros(0, int)
+    gbody = np.asarray(m.geom_bodyid)
+    for dim in (1, 3):
+        sel = np.nonzero(dims == dim)[0]
+        g = geoms[sel]
+        b1, b2 = gbody[g[:, 0]], gbody[g[:, 1]]
+        k, oh1, oh2 = _slots(b1, b2, nb)
+        out[f"contact{dim}"] = {"con": sel, "b1": b1, "b2": b2, "oh1": oh1, "oh2": oh2}
+        out["first"].append(np.repeat(k, 1 if dim == 1 else 4))
+    out["first"] = np.concatenate(out["first"]).astype(np.int32)
+    # fixed tendons: (ntendon, 2, 3) slots of each wrap's dof
+    wo, prm_adr = np.asarray(m.wrap_objid), []
+    t_first, t_q, t_s, t_c = [], [], [], []
+    for t in range(int(m.ntendon)):
+        adr, num = int(m.tendon_adr[t]), int(m.tendon_num[t])
+        dofs = np.asarray(m.jnt_dofadr)[wo[adr : adr + num]]
+        k = min(int(dofs.min()) // BLOCK, nb - 2)
+        t_first.append(k)
+        for w, dof in zip(range(adr, adr + num), dofs):
+            t_q.append(t), t_s.append(int(dof) // BLOCK - k), t_c.append(int(dof) % BLOCK), prm_adr.append(w)
+    out["tendon"] = {"first": np.asarray(t_first, np.int32), "q": np.asarray(t_q, int), "s": np.asarray(t_s, int),
+                     "c": np.asarray(t_c, int), "wrap": np.asarray(prm_adr, int)}
+    return out
 
 
 # ----------------------------------------------------------------------------------------------
-# the step
+# position stage: tendons, tendon armature, constraint rows (all compressed)
 # ----------------------------------------------------------------------------------------------
+
+
+def _body_jac(m, d, body, point):
+    """`support.jac` for world-child bodies: (k, 3 dofs, 3) point and rotation Jacobians of the
+    own 3 dofs of MuJoCo bodies `body` (static (k,), 0 = world: zero) at points (k, 3) (m)."""
+    nb = m.nv // BLOCK
+    body = np.asarray(body, int)
+    cd = d.cdof.reshape(nb, BLOCK, 6)[np.clip(body - 1, 0, nb - 1)]  # (k, 3, 6)
+    offset = point - d.subtree_com[np.asarray(m.body_rootid)[body]]
+    jacp = cd[..., 3:] + jnp.cross(cd[..., :3], offset[:, None, :])
+    mask = (body > 0)[:, None, None]
+    return jacp * mask, cd[..., :3] * mask
+
+
+def tendon(m, d, lay=None):
+    """`smooth.tendon` for fixed tendons: ten_length (m or rad) into d and the moment arms as
+    `Rows` (ten_J compressed; d._impl.ten_J is left as it came in)."""
+    if not m.ntendon:
+        return d, Rows(vals=jnp.zeros((0, 2, BLOCK), d.qpos.dtype), first=(), nv=int(m.nv))
+    lay = layout(m) if lay is None else lay
+    t = lay["tendon"]
+    wo = np.asarray(m.wrap_objid)[t["wrap"]]
+    coef = m.wrap_prm[t["wrap"]]
+    length = jax.ops.segment_sum(coef * d.qpos[np.asarray(m.jnt_qposadr)[wo]], t["q"], int(m.ntendon))
+    vals = jnp.zeros((int(m.ntendon), 2, BLOCK), d.qpos.dtype).at[t["q"], t["s"], t["c"]].add(coef)
+    rows = Rows(vals=vals, first=tuple(int(v) for v in t["first"]), nv=int(m.nv))
+    return d.replace(ten_length=length), rows
 
 
 def _m_index(m) -> np.ndarray:
@@ -321,36 +540,230 @@ def _m_index(m) -> np.ndarray:
     return idx  # -1: a structurally zero entry of a block
 
 
-def mass_blocks(m, d) -> jax.Array:
-    """(N, 3, 3) diagonal blocks of the mass matrix M (M is block diagonal for world-child bodies)."""
+def tendon_armature(m, d, ten: Rows):
+    """`smooth.tendon_armature`: M += ten_J^T diag(armature) ten_J, from the compressed rows.
+    Sparse M keeps only its own (within-body) entries, as MJX does; a dense M (nv < 60) gets the
+    full product (neighbour blocks included)."""
+    if not m.ntendon:
+        return d
+    diag, upper = ten.blocks(m.tendon_armature)
+    if support.is_sparse(m):
+        rowadr, rownnz, colind = np.asarray(m.M_rowadr), np.asarray(m.M_rownnz), np.asarray(m.M_colind)
+        i = np.repeat(np.arange(m.nv), rownnz)
+        j = colind[np.concatenate([np.arange(a, a + n) for a, n in zip(rowadr, rownnz)])]
+        add = diag[i // BLOCK, i % BLOCK, j % BLOCK]
+        return d.tree_replace({"_impl.M": d._impl.M + add})
+    nb = m.nv // BLOCK
+    full = jnp.zeros((nb, BLOCK, nb, BLOCK), diag.dtype)
+    b = np.arange(nb)
+    full = full.at[b, :, b, :].set(diag)
+    full = full.at[b[:-1], :, b[1:], :].set(upper).at[b[1:], :, b[:-1], :].set(jnp.swapaxes(upper, -1, -2))
+    return d.tree_replace({"_impl.M": d._impl.M + full.reshape(m.nv, m.nv)})
+
+
+def _finish(m, d, j: Rows, pos_aref, pos_imp, invweight, solref, solimp, margin, frictionloss):
+    """The row-wise tail of `constraint.make_constraint` (impedance, aref, D) on compressed rows."""
+    jv = j.dot(d.qvel)
+
+    def fn(jv, pos_aref, pos_imp, invweight, solref, solimp, margin, frictionloss):
+        k, b, imp = constraint._kbi(m, solref, solimp, pos_imp)
+        r = jnp.maximum(invweight * (1 - imp) / imp, mujoco.mjMINVAL)
+        aref = -b * jv - k * imp * pos_aref
+        return aref, r, pos_aref + margin, margin, frictionloss
+
+    aref, r, pos, margin, frictionloss = jax.vmap(fn)(jv, pos_aref, pos_imp, invweight, solref, solimp, margin,
+                                                      frictionloss)
+    return d.tree_replace({
+        "_impl.efc_D": 1 / r, "_impl.efc_aref": aref, "_impl.efc_pos": pos,
+        "_impl.efc_margin": margin, "_impl.efc_frictionloss": frictionloss,
+    })
+
+
+def make_constraint(m, d, lay=None):
+    """`constraint.make_constraint` for the rows `validate` admits (connect equalities, then
+    frictionless and condim-3 pyramidal contacts, in MJX's order and with MJX's masking of
+    inactive rows), with J built compressed: returns (d with efc_D, efc_aref, efc_pos, efc_margin,
+    efc_frictionloss set, J as `Rows`). d._impl.efc_J is left as it came in (not materialised)."""
+    lay = layout(m) if lay is None else lay
+    nb, dt = lay["nb"], d.qpos.dtype
+    parts = []  # (vals (r,2,3), pos_aref, pos_imp, invweight, solref (r,2), solimp (r,5), margin, frictionloss)
+
+    c = lay["connect"]
+    if c["eq"].size:
+        eq = c["eq"]
+        data = m.eq_data[eq]
+        pos1 = jnp.einsum("kij,kj->ki", d.xmat[c["b1"]], data[:, 0:3]) + d.xpos[c["b1"]]
+        pos2 = jnp.einsum("kij,kj->ki", d.xmat[c["b2"]], data[:, 3:6]) + d.xpos[c["b2"]]
+        pos = pos1 - pos2
+        jp1, _ = _body_jac(m, d, c["b1"], pos1)
+        jp2, _ = _body_jac(m, d, c["b2"], pos2)
+        # row x of an equality: slot s holds oh1[s] jacp1[:, x] - oh2[s] jacp2[:, x]
+        vals = (c["oh1"][:, None, :, None] * jnp.swapaxes(jp1, 1, 2)[:, :, None, :]
+                - c["oh2"][:, None, :, None] * jnp.swapaxes(jp2, 1, 2)[:, :, None, :])  # (k, 3, 2, 3)
+        active = d.eq_active[eq].astype(dt)
+        pos_imp = jax.vmap(math.norm)(pos)
+        invw = m.body_invweight0[c["b1"], 0] + m.body_invweight0[c["b2"], 0]
+        a3 = active[:, None]
+        rep = lambda x: jnp.repeat(x * active.reshape((-1,) + (1,) * (x.ndim - 1)), 3, axis=0)  # noqa: E731
+        parts.append((
+            (vals * a3[:, :, None, None]).reshape(-1, 2, BLOCK),
+            (pos * a3).reshape(-1),
+            rep(pos_imp), rep(invw), rep(m.eq_solref[eq]), rep(m.eq_solimp[eq]),
+            jnp.zeros(3 * eq.size, dt), jnp.zeros(3 * eq.size, dt),
+        ))
+
+    con = d._impl.contact
+    for dim in (1, 3):
+        cc = lay[f"contact{dim}"]
+        if not cc["con"].size:
+            continue
+        sel = cc["con"]
+        cpos, frame = con.pos[sel], con.frame[sel]
+        dist, margin_c = con.dist[sel], con.includemargin[sel]
+        friction, solref, solimp = con.friction[sel], con.solref[sel], con.solimp[sel]
+        pos = dist - margin_c
+        active = (pos < 0).astype(dt)
+        jp1, _ = _body_jac(m, d, cc["b1"], cpos)
+        jp2, _ = _body_jac(m, d, cc["b2"], cpos)
+        jd = (cc["oh2"][:, :, None, None] * jp2[:, None] - cc["oh1"][:, :, None, None] * jp1[:, None])  # (k,2,3d,3x)
+        diff = jnp.einsum("kfx,ksdx->kfsd", frame, jd)  # frame @ (jac2p - jac1p).T, per slot
+        invw = m.body_invweight0[cc["b1"], 0] + m.body_invweight0[cc["b2"], 0]
+        if dim == 1:
+            j = diff[:, :1]
+        else:
+            fri = jnp.repeat(friction[:, :2], 2, axis=1).at[:, 1::2].mul(-1)  # (k, 4)
+            j = diff[:, :1] + jnp.repeat(diff[:, 1:3], 2, axis=1) * fri[:, :, None, None]
+            f0 = fri[:, 0]
+            invw = invw + f0 * f0 * invw
+            invw = invw * 2 * f0 * f0 / m.opt.impratio
+        nr = j.shape[1]
+        rep = lambda x: jnp.repeat(x, nr, axis=0)  # noqa: E731
+        parts.append((
+            (j * active[:, None, None, None]).reshape(-1, 2, BLOCK),
+            rep(pos * active), rep(pos), rep(invw), rep(solref), rep(solimp), rep(margin_c),
+            jnp.zeros(nr * sel.size, dt),
+        ))
+
+    if not parts:
+        return d, Rows(vals=jnp.zeros((0, 2, BLOCK), dt), first=(), nv=int(m.nv))
+    cat = [jnp.concatenate(x) for x in zip(*parts)]
+    if cat[0].shape[0] != int(d._impl.nefc):
+        raise ValueError(f"chain_solver: built {cat[0].shape[0]} constraint rows, MJX's data has nefc="
+                         f"{int(d._impl.nefc)} (a row type the compressed path does not know)")
+    rows = Rows(vals=cat[0], first=tuple(int(v) for v in lay["first"]), nv=int(m.nv))
+    return _finish(m, d, rows, *cat[1:]), rows
+
+
+def fwd_position(m, d, lay=None):
+    """`forward.fwd_position` with compressed tendon and constraint Jacobians.
+    Returns (d, efc rows, tendon rows)."""
+    lay = layout(m) if lay is None else lay
+    d = smooth.kinematics(m, d)
+    d = smooth.com_pos(m, d)
+    d = smooth.camlight(m, d)
+    d, ten = tendon(m, d, lay)
+    d = smooth.crb(m, d)
+    d = tendon_armature(m, d, ten)
+    d = smooth.factor_m(m, d)
+    d = collision_driver.collision(m, d)
+    d, efc = make_constraint(m, d, lay)
+    d = smooth.transmission(m, d)
+    return d, efc, ten
+
+
+# ----------------------------------------------------------------------------------------------
+# velocity and acceleration stages
+# ----------------------------------------------------------------------------------------------
+
+
+def passive(m, d, ten: Rows):
+    """`passive.passive` for slide/hinge joints and fixed tendons (no gravcomp, no fluid)."""
+    if m.opt.disableflags & (DisableBit.SPRING | DisableBit.DAMPER):
+        return d.replace(qfrc_passive=jnp.zeros(m.nv), qfrc_gravcomp=jnp.zeros(m.nv))
+    jnt = np.asarray(m.dof_jntid)
+    qadr = np.asarray(m.jnt_qposadr)[jnt]
+    qfrc = -m.jnt_stiffness[jnt] * (d.qpos[qadr] - m.qpos_spring[qadr])
+    qfrc -= m.dof_damping * d.qvel
+    if m.ntendon:
+        below, above = m.tendon_lengthspring.T - d.ten_length
+        frc_spring = jnp.where(below > 0, m.tendon_stiffness * below, 0)
+        frc_spring = jnp.where(above < 0, m.tendon_stiffness * above, frc_spring)
+        frc_damper = -m.tendon_damping * d._impl.ten_velocity
+        qfrc += ten.tdot(frc_spring + frc_damper)
+    return d.replace(qfrc_passive=qfrc, qfrc_gravcomp=jnp.zeros(m.nv))
+
+
+def fwd_velocity(m, d, ten: Rows):
+    """`forward.fwd_velocity`; tendon velocities and forces from the compressed ten_J. The tendon
+    bias (armature x d ten_J/dt qdot) of fixed tendons is exactly zero and skipped."""
+    d = d.tree_replace({
+        "_impl.actuator_velocity": d._impl.actuator_moment @ d.qvel,
+        "_impl.ten_velocity": ten.dot(d.qvel) if m.ntendon else d._impl.ten_velocity,
+    })
+    d = smooth.com_vel(m, d)
+    d = passive(m, d, ten)
+    return smooth.rne(m, d)
+
+
+def xfrc_accumulate(m, d):
+    """`support.xfrc_accumulate` for world-child bodies: each body's applied force (N) and
+    torque (N m) at its centre of mass act on its own 3 dofs only."""
+    body = np.arange(1, m.nbody)
+    jacp, jacr = _body_jac(m, d, body, d.xipos[1:])
+    f, t = d.xfrc_applied[1:, :3], d.xfrc_applied[1:, 3:]
+    return (jnp.einsum("kdx,kx->kd", jacp, f) + jnp.einsum("kdx,kx->kd", jacr, t)).reshape(-1)
+
+
+def fwd_acceleration(m, d):
+    """`forward.fwd_acceleration` with the per-body applied forces."""
+    qfrc_applied = d.qfrc_applied + xfrc_accumulate(m, d)
+    qfrc_smooth = d.qfrc_passive - d.qfrc_bias + d.qfrc_actuator + qfrc_applied
+    return d.replace(qfrc_smooth=qfrc_smooth, qacc_smooth=smooth.solve_m(m, d, qfrc_smooth))
+
+
+# ----------------------------------------------------------------------------------------------
+# constraint solve and integration
+# ----------------------------------------------------------------------------------------------
+
+
+def mass_tridiag(m, d):
+    """Blocks of M: diagonal (N, 3, 3) and upper (N - 1, 3, 3) (nonzero only for a dense M
+    with tendon armature; MJX's sparse M keeps within-body entries only)."""
     nb = m.nv // BLOCK
     if support.is_sparse(m):
         idx = _m_index(m)
         qm = jnp.concatenate([d._impl.M, jnp.zeros(1, d._impl.M.dtype)])  # address -1 reads the zero
-        return qm[np.where(idx < 0, qm.shape[0] - 1, idx)]
+        return qm[np.where(idx < 0, qm.shape[0] - 1, idx)], jnp.zeros((nb - 1, BLOCK, BLOCK), qm.dtype)
     full = d._impl.M.reshape(nb, BLOCK, nb, BLOCK)
     i = np.arange(nb)
-    return full[i, :, i, :]
+    return full[i, :, i, :], full[i[:-1], :, i[1:], :]
 
 
-def _rows(x, nb):
-    return x.reshape(x.shape[0], nb, BLOCK)
+def mass_blocks(m, d) -> jax.Array:
+    """(N, 3, 3) diagonal blocks of the mass matrix M."""
+    return mass_tridiag(m, d)[0]
 
 
-def _update_gradient(m, d, ctx, m_blocks, method):
+def _update_gradient(m, d, ctx, m_tri, efc: Rows, method):
     """As `solver._update_gradient` (Newton, pyramidal) with the block-tridiagonal Hessian."""
     grad = ctx.Ma - d.qfrc_smooth - ctx.qfrc_constraint
     nb = m.nv // BLOCK
-    diag, upper = blocks(_rows(d._impl.efc_J, nb), d._impl.efc_D * ctx.active)
-    h_diag = _sym(m_blocks + diag)
-    mgrad = tridiag_solve(h_diag, upper, grad.reshape(nb, BLOCK), method).reshape(-1)
+    diag, upper = efc.blocks(d._impl.efc_D * ctx.active)
+    h_diag = _sym(m_tri[0] + diag)
+    mgrad = tridiag_solve(h_diag, m_tri[1] + upper, grad.reshape(nb, BLOCK), method).reshape(-1)
     return ctx.replace(grad=grad, Mgrad=mgrad)
 
 
-def solve(m, d, method: str = "pcr"):
-    """`solver.solve` (Newton, pyramidal) with the block-tridiagonal Hessian solve; with
-    iterations == 1 the unused final gradient update is skipped."""
-    m_blocks = mass_blocks(m, d)
+def solve(m, d, method: str = "pcr", efc: Rows | None = None):
+    """`solver.solve` (Newton, pyramidal) with the block-tridiagonal Hessian solve and the
+    compressed J in every matvec (MJX's own Context / line search / constraint update run with
+    `efc` standing in for efc_J); with iterations == 1 the unused final gradient update is
+    skipped. `efc` None: compressed from d._impl.efc_J with the model's static row layout."""
+    if efc is None:
+        efc = compress(d._impl.efc_J, layout(m)["first"])
+    efc_j = d._impl.efc_J
+    d = d.tree_replace({"_impl.efc_J": efc})
+    m_tri = mass_tridiag(m, d)
 
     def cond(ctx):
         improvement = solver._rescale(m, d, ctx.prev_cost - ctx.cost)
@@ -364,7 +777,7 @@ def solve(m, d, method: str = "pcr"):
         ctx = solver._linesearch(m, d, ctx)
         ctx = solver._update_constraint(m, d, ctx)
         if with_gradient:
-            ctx = _update_gradient(m, d, ctx, m_blocks, method)
+            ctx = _update_gradient(m, d, ctx, m_tri, efc, method)
             ctx = ctx.replace(search=-ctx.Mgrad)
         return ctx.replace(solver_niter=ctx.solver_niter + 1)
 
@@ -376,7 +789,7 @@ def solve(m, d, method: str = "pcr"):
     d = d.replace(qacc=qacc)
 
     ctx = solver.Context.create(m, d, grad=False)
-    ctx = _update_gradient(m, d, ctx, m_blocks, method)
+    ctx = _update_gradient(m, d, ctx, m_tri, efc, method)
     ctx = ctx.replace(search=-ctx.Mgrad)
     if m.opt.iterations == 1:
         ctx = body(ctx, with_gradient=False)
@@ -384,18 +797,19 @@ def solve(m, d, method: str = "pcr"):
         ctx = jax.lax.while_loop(cond, body, ctx)
 
     return d.tree_replace({
+        "_impl.efc_J": efc_j,
         "qfrc_constraint": ctx.qfrc_constraint,
         "qacc": ctx.qacc,
         "_impl.efc_force": ctx.efc_force,
     })
 
 
-def implicit(m, d, method: str = "pcr"):
-    """`forward.implicit` (implicitfast) with qm = M - dt qDeriv assembled in 3x3 blocks."""
+def implicit(m, d, method: str = "pcr", ten: Rows | None = None):
+    """`forward.implicit` (implicitfast) with qm = M - dt qDeriv assembled in 3x3 blocks.
+    `ten` None: tendon rows compressed from d._impl.ten_J."""
     nb = m.nv // BLOCK
     dt = m.opt.timestep
-    diag = mass_blocks(m, d)
-    upper = jnp.zeros((nb - 1, BLOCK, BLOCK), diag.dtype)
+    diag, upper = mass_tridiag(m, d)
     has_deriv = False
     if not m.opt.disableflags & DisableBit.ACTUATION:  # d qfrc_actuator / d qvel
         has_deriv = True
@@ -406,13 +820,15 @@ def implicit(m, d, method: str = "pcr"):
             gain_vel = m.actuator_gainprm[:, 2] * affine_gain
             ctrl = d.ctrl.at[m.actuator_dyntype != mujoco.mjtDyn.mjDYN_NONE].set(d.act)
             vel = bias_vel + gain_vel * ctrl
-            a_d, a_u = blocks(_rows(d._impl.actuator_moment, nb), vel)
+            a_d, a_u = blocks(d._impl.actuator_moment.reshape(m.nu, nb, BLOCK), vel)
             diag, upper = diag - dt * a_d, upper - dt * a_u
     if not m.opt.disableflags & DisableBit.DAMPER:  # d qfrc_passive / d qvel
         has_deriv = True
         diag = diag + dt * jax.vmap(jnp.diag)(m.dof_damping.reshape(nb, BLOCK))
         if m.ntendon:
-            t_d, t_u = blocks(_rows(d._impl.ten_J, nb), m.tendon_damping)
+            if ten is None:
+                ten = compress(d._impl.ten_J, layout(m)["tendon"]["first"])
+            t_d, t_u = ten.blocks(m.tendon_damping)
             diag, upper = diag + dt * t_d, upper + dt * t_u
     if not m.opt.disableflags & (DisableBit.DAMPER | DisableBit.SPRING) and m.opt._impl.has_fluid_params:
         raise NotImplementedError("fluid drag not supported for implicitfast")
@@ -425,21 +841,21 @@ def implicit(m, d, method: str = "pcr"):
 
 
 def step(m: mjx.Model, d: mjx.Data, method: str = "pcr") -> mjx.Data:
-    """Drop-in for `mjx.step` on a validated chain model (see `validate`): same physics, with the
-    Newton Hessian and the implicitfast matrix solved block-tridiagonally (cost ~linear in N)."""
+    """Drop-in for `mjx.step` on a validated chain model (see `validate`): same physics, with
+    every constraint / tendon Jacobian compressed (`Rows`) and the Newton Hessian and the
+    implicitfast matrix solved block-tridiagonally: cost linear in N. d._impl.efc_J and
+    d._impl.ten_J are passed through unchanged (never materialised; `Rows.dense` rebuilds them)."""
     validate(m)
-    d = forward.fwd_position(m, d)
-    d = sensor.sensor_pos(m, d)
-    d = forward.fwd_velocity(m, d)
-    d = sensor.sensor_vel(m, d)
+    lay = layout(m)
+    d, efc, ten = fwd_position(m, d, lay)
+    d = fwd_velocity(m, d, ten)
     d = forward.fwd_actuation(m, d)
-    d = forward.fwd_acceleration(m, d)
-    if d._impl.efc_J.size == 0:
+    d = fwd_acceleration(m, d)
+    if efc.vals.shape[0] == 0:
         d = d.replace(qacc=d.qacc_smooth)
     else:
-        d = solve(m, d, method)
-        d = sensor.sensor_acc(m, d)
-    return implicit(m, d, method)
+        d = solve(m, d, method, efc)
+    return implicit(m, d, method, ten)
 
 
 SOLVERS = ("chain", "mjx")

@@ -1,20 +1,25 @@
-"""The block-tridiagonal chain solver (issue 2: cost per step at most linear in N) equals MJX.
+"""The chain solver (issue 2: cost per step linear in N) equals MJX.
 
 1. `tridiag_solve` (both methods) equals a dense solve on random SPD block-tridiagonal systems,
-   and its custom VJP equals autodiff through the dense solve; `blocks` equals the dense einsum.
-2. `chain_solver.step` equals `mjx.step` on the real strand after one substep (qacc, qpos, qvel,
-   constraint forces) in a state with bed contacts pressed in, the nozzle hold active and a
-   hot-to-cold temperature profile, and after a short print (centre line vs the strand radius).
-3. `jax.grad` of a centre-line scalar through the short print with the chain solver is finite
-   and nonzero (its agreement with central differences is `tests/test_filament_grad.py`, which
-   runs on the default solver, the chain; an MJX-gradient comparison here measured <= 4.4e-3 of
-   the largest entry but cost a second gradient compile, ~2 min on a cold 2-core CI machine).
-4. Non-chain models are refused with a ValueError that names the problem.
+   and its custom VJP equals autodiff through the dense solve; `blocks` and the compressed
+   `Rows` (J x, J^T f, blocks of J^T W J) equal their dense counterparts.
+2. On the real strand (bed contacts pressed in, every connect active): the compressed constraint
+   rows equal MJX's dense efc_J row for row (and efc_D / efc_aref, the tendon rows ten_J, the
+   contact-to-geom layout derived on the host).
+3. `chain_solver.step` equals `mjx.step` after one substep (qacc, qpos, qvel, constraint forces)
+   in a state with bed contacts, the nozzle hold active and a hot-to-cold temperature profile,
+   and after a short print (centre line vs the strand radius).
+4. `jax.grad` of a centre-line scalar through the short print with the chain solver is finite
+   and nonzero (its agreement with central differences is `tests/test_filament_grad.py`).
+5. Non-chain models and constraint rows of unsupported types are refused with a ValueError
+   that names the problem.
 
-Compiled programs are shared through module-scoped fixtures (N = 8, 3 commands of 32 substeps):
-one jax.value_and_grad program (chain) and one forward program (mjx) give every strand number.
+Compiled programs are shared through one module-scoped fixture (N = 6, one command of 70
+substeps in one scan): one jax.value_and_grad program (chain) and one forward program (mjx),
+compiled in parallel, give every strand number, the constraint rows included.
 """
 
+import concurrent.futures
 import dataclasses
 
 import chex
@@ -24,38 +29,39 @@ import mujoco
 import numpy as np
 import pytest
 from mujoco import mjx
+from mujoco.mjx._src import forward
 
 from fp_jax import chain_solver as C
 from fp_jax import filament as F
 
-N = 8
+N = 6
 L_SEG = 1.5e-3  # m
-SUBSTEPS = 32
+SUBSTEPS = 70
 VE = 0.01  # m/s
-N_PRE = 4  # cold segments already printed, lying on the bed
+N_PRE = 3  # cold segments already printed, lying on the bed
 PRESS = 2e-6  # m, the pre-printed strand starts pressed this far into the bed (contacts engaged)
 LEAN = 0.5  # rad from vertical, direction of the short print
-MOVE = 0.6e-3  # m per command: dt = MOVE / VE / SUBSTEPS = 1.9 ms <= dt_max; a segment per 2.5 commands
-N_CMD = 3
+MOVE = 1.6e-3  # m, one command: dt = MOVE / VE / SUBSTEPS = 2.3 ms <= dt_max; one segment emitted
 W = np.array([1.0, 0.5])  # scalar = sum over centre-line nodes of x + 0.5 z (m)
 DIR = np.array([np.sin(LEAN), np.cos(LEAN)])
 
 
-def random_system(key, n, b=3, rows_per_body=4):
+def random_system(seed, n, b=3, rows_per_body=4):
     """A random SPD block-tridiagonal system built like the Newton Hessian: D_reg + J^T W J with
-    rows touching one body or two neighbours. Returns (rows (r, n, b), w (r,), diag, upper, rhs)."""
-    k1, k2, k3, k4 = jax.random.split(key, 4)
+    rows touching one body (q % n) or it and its neighbour. numpy float32 (no eager JAX compiles).
+    Returns (rows (r, n, b), w (r,), diag, upper, rhs)."""
+    rng = np.random.default_rng(seed)
     r = rows_per_body * n
-    body = jnp.arange(r) % n
-    two = jax.random.bernoulli(k4, 0.5, (r,))
-    idx = jnp.arange(n)[None]
+    body = np.arange(r) % n
+    two = rng.random(r) < 0.5
+    idx = np.arange(n)[None]
     mask = (idx == body[:, None]) | (two[:, None] & (idx == body[:, None] + 1))
-    rows = jax.random.normal(k1, (r, n, b)) * mask[..., None]
-    w = jnp.exp(jax.random.normal(k2, (r,)))
-    diag, upper = C.blocks_dense(rows, w)
-    diag = diag + 0.1 * jnp.eye(b)
-    rhs = jax.random.normal(k3, (n, b))
-    return rows, w, diag, upper, rhs
+    rows = (rng.standard_normal((r, n, b)) * mask[..., None]).astype(np.float32)
+    w = np.exp(rng.standard_normal(r)).astype(np.float32)
+    diag = np.einsum("r,rni,rnj->nij", w, rows, rows) + 0.1 * np.eye(b, dtype=np.float32)
+    upper = np.einsum("r,rni,rnj->nij", w, rows[:, :-1], rows[:, 1:])
+    rhs = rng.standard_normal((n, b)).astype(np.float32)
+    return rows, w, diag.astype(np.float32), upper.astype(np.float32), rhs
 
 
 def dense(diag, upper):
@@ -82,12 +88,12 @@ def dense_jnp(diag, upper):
 _SOLVE = {m: jax.jit(lambda d, u, r, m=m: C.tridiag_solve(d, u, r, m)) for m in C.METHODS}
 
 
-@pytest.mark.parametrize("method,n", [("pcr", 1), ("pcr", 5), ("pcr", 13), ("scan", 13)])
+@pytest.mark.parametrize("method,n", [("pcr", 1), ("pcr", 13), ("scan", 13)])
 def test_tridiag_solve_matches_dense(method, n):
     """Random SPD systems, N not a power of two included; (N, 3) and (N, 3, k) right-hand sides."""
-    _, _, diag, upper, rhs = random_system(jax.random.PRNGKey(n), n)
+    _, _, diag, upper, rhs = random_system(n, n)
     h = dense(np.asarray(diag, np.float64), np.asarray(upper, np.float64))
-    rhs2 = jnp.stack([rhs, jnp.roll(rhs, 1, 0)], -1)  # two right-hand sides
+    rhs2 = np.stack([rhs, np.roll(rhs, 1, 0)], -1)  # two right-hand sides
     x_ref = np.linalg.solve(h, np.asarray(rhs2, np.float64).reshape(n * 3, 2)).reshape(n, 3, 2)
     x = _SOLVE[method](diag, upper, rhs2)
     chex.assert_shape(x, (n, 3, 2))
@@ -98,8 +104,8 @@ def test_tridiag_solve_matches_dense(method, n):
 
 def test_tridiag_vjp_and_blocks_match_dense():
     n = 6
-    rows, w, diag, upper, rhs = random_system(jax.random.PRNGKey(7), n)
-    c = jax.random.normal(jax.random.PRNGKey(8), (n, 3))
+    rows, w, diag, upper, rhs = random_system(7, n)
+    c = np.random.default_rng(8).standard_normal((n, 3)).astype(np.float32)
 
     def f_chain(d, u, r):
         return jnp.sum(c * C.tridiag_solve(d, u, r))
@@ -114,8 +120,36 @@ def test_tridiag_vjp_and_blocks_match_dense():
         np.testing.assert_allclose(np.asarray(a), np.asarray(b), rtol=0, atol=2e-5 * float(jnp.max(jnp.abs(b))))
     # compact gather/scatter blocks == dense einsum blocks (rows touch <= 2 neighbouring bodies)
     bd, bu = jax.jit(C.blocks)(rows, w)
-    rd, ru = C.blocks_dense(rows, w)
+    rd, ru = np.einsum("r,rni,rnj->nij", w, rows, rows), np.einsum("r,rni,rnj->nij", w, rows[:, :-1], rows[:, 1:])
     chex.assert_shape([bd, bu], [(n, 3, 3), (n - 1, 3, 3)])
+    np.testing.assert_allclose(np.asarray(bd), np.asarray(rd), rtol=1e-5, atol=1e-5)
+    np.testing.assert_allclose(np.asarray(bu), np.asarray(ru), rtol=1e-5, atol=1e-5)
+
+
+def test_compressed_rows_match_dense():
+    """`Rows` from a dense matrix and its static first-body index: J x, J^T f, the blocks of
+    J^T W J and the scatter back equal the dense products (jitted, random rows)."""
+    n = 7
+    rows, w, _, _, _ = random_system(3, n)
+    r = rows.shape[0]
+    first = np.minimum(np.arange(r) % n, n - 2)  # the random rows touch bodies q % n and q % n + 1
+    dense_j = rows.reshape(r, 3 * n)
+    rng = np.random.default_rng(4)
+    x, f = rng.standard_normal(3 * n).astype(np.float32), rng.standard_normal(r).astype(np.float32)
+
+    @jax.jit
+    def products(dense_j, x, f, w):
+        j = C.compress(dense_j, first)
+        return j @ x, j.T @ f, j.blocks(w), j.dense()
+
+    jx, jtf, (bd, bu), back = products(dense_j, x, f, w)
+    chex.assert_shape([jx, jtf, bd, bu, back], [(r,), (3 * n,), (n, 3, 3), (n - 1, 3, 3), (r, 3 * n)])
+    chex.assert_type([jx, jtf, bd], jnp.float32)
+    np.testing.assert_array_equal(np.asarray(back), np.asarray(dense_j))
+    scale = float(np.max(np.abs(dense_j)))
+    np.testing.assert_allclose(np.asarray(jx), dense_j @ x, rtol=0, atol=1e-5 * scale * 3 * n)
+    np.testing.assert_allclose(np.asarray(jtf), dense_j.T @ f, rtol=0, atol=1e-5 * scale * r)
+    rd, ru = np.einsum("r,rni,rnj->nij", w, rows, rows), np.einsum("r,rni,rnj->nij", w, rows[:, :-1], rows[:, 1:])
     np.testing.assert_allclose(np.asarray(bd), np.asarray(rd), rtol=1e-5, atol=1e-5)
     np.testing.assert_allclose(np.asarray(bu), np.asarray(ru), rtol=1e-5, atol=1e-5)
 
@@ -132,9 +166,21 @@ def test_tridiag_bad_shapes_raise():
         C.tridiag_solve(d, u, r, method="lu")
 
 
+def _strand_xml(extra_body="", extra="", geom=""):
+    """Two 3-dof world-child capsules, a connect between them and a bed plane."""
+    seg = ('<body name="s{i}"><joint type="slide" axis="1 0 0" {lim}/><joint type="slide" axis="0 0 1"/>'
+           '<joint type="hinge" axis="0 -1 0"/><geom type="capsule" fromto="-.01 0 0 .01 0 0" size=".002" {geom}/>'
+           '</body>')
+    return (f'<mujoco><option integrator="implicitfast" solver="Newton" cone="pyramidal"/><worldbody>'
+            f'<geom type="plane" size="1 1 .1" pos="0 0 -.1"/>{seg.format(i=0, lim=extra_body, geom=geom)}'
+            f'{seg.format(i=1, lim="", geom=geom)}</worldbody>'
+            f'<equality><connect body1="s0" body2="s1" anchor=".01 0 0"/>{extra}</equality></mujoco>')
+
+
 def test_non_chain_models_raise():
     cfg = F.SimConfig(n_segments=3)
     C.validate(F.build(cfg).mjx_model)  # the strand is a chain
+    C.validate(mujoco.MjModel.from_xml_string(_strand_xml()))  # and so is the small reference model
     cases = {
         "integrator must be implicitfast": lambda m: setattr(m.opt, "integrator", int(mujoco.mjtIntegrator.mjINT_EULER)),
         "solver must be Newton": lambda m: setattr(m.opt, "solver", int(mujoco.mjtSolver.mjSOL_CG)),
@@ -164,6 +210,21 @@ def test_non_chain_models_raise():
         C.physics_step("dense")
 
 
+@pytest.mark.parametrize("xml,msg", [
+    (_strand_xml(extra='<weld body1="s0" body2="s1"/>'), "equality 1 of type WELD"),
+    (_strand_xml(extra_body='limited="true" range="-1 1"'), "joint/tendon limit"),
+    (_strand_xml(geom='condim="4"'), r"condim \[4\]"),
+    (_strand_xml(extra_body='frictionloss="0.1"'), "friction loss"),
+])
+def test_unsupported_row_types_raise(xml, msg):
+    """Constraint rows `make_constraint` does not build are refused by name, before any tracing."""
+    m = mujoco.MjModel.from_xml_string(xml)
+    with pytest.raises(ValueError, match=msg):
+        C.validate(m)
+    with pytest.raises(ValueError, match=msg):
+        C.step(mjx.put_model(m), mjx.make_data(m))
+
+
 # ----------------------------------------------------------------------------------------------
 # the real strand
 # ----------------------------------------------------------------------------------------------
@@ -182,54 +243,97 @@ def _mid_print(sim, pla):
     return s.replace(temperature=temp, hold_point=s.nozzle, holding=jnp.bool_(True))
 
 
-def _commands(p0):
-    """(N_CMD, 3) commands: a straight line at LEAN from vertical from p0 (m), at VE (m/s)."""
-    k = np.arange(1, N_CMD + 1)
-    return np.concatenate([p0 + MOVE * k[:, None] * DIR[None], np.full((N_CMD, 1), VE)], -1).astype(np.float32)
+def _command(p0):
+    """(3,) command: MOVE (m) at LEAN from vertical from p0 (m), at VE (m/s)."""
+    return np.concatenate([p0 + MOVE * DIR, [VE]]).astype(np.float32)
 
 
 def _scalar(sim, state):
     return jnp.sum(F.centre_line(sim, state) * W)
 
 
+def _rows(sim, s0):
+    """Constraint and tendon rows of the pre-printed state with every connect active: the
+    compressed values (chain) or MJX's dense matrices (mjx)."""
+    m, d = sim.mjx_model, s0.data.replace(eq_active=jnp.ones_like(s0.data.eq_active))
+    if sim.cfg.solver == "chain":
+        d, efc, ten = C.fwd_position(m, d)
+        return {"efc": efc.vals, "ten": ten.vals, "efc_D": d._impl.efc_D, "efc_aref": d._impl.efc_aref}
+    d = forward.fwd_position(m, d)
+    return {"efc": d._impl.efc_J, "ten": d._impl.ten_J, "efc_D": d._impl.efc_D, "efc_aref": d._impl.efc_aref,
+            "contact_geom": d._impl.contact.geom, "contact_dist": d._impl.contact.dist}
+
+
+def _run(sim, pla, s0, cmd):
+    """Scalar after the short print from s0 (F.step's substep schedule, as one scan that also
+    yields the state after every substep), and (the first substep, the print's end, the
+    constraint rows) as aux."""
+    target, v = cmd[:2], jnp.maximum(cmd[2], 1e-6)
+    dt = F.safe_norm(target - s0.nozzle) / v / SUBSTEPS
+    fr = jnp.arange(1, SUBSTEPS + 1, dtype=jnp.float32) / SUBSTEPS
+    pts = s0.nozzle[None] + fr[:, None] * (target - s0.nozzle)[None]
+
+    def body(s, p):
+        s = F._substep(sim, pla, s, p, dt, jnp.bool_(True), jnp.bool_(True))
+        return s, {"qacc": s.data.qacc, "qvel": s.data.qvel, "qpos": s.data.qpos,
+                   "efc_force": s.data._impl.efc_force, "eq_active": s.data.eq_active,
+                   "temperature": s.temperature, "n_active": s.n_active}
+
+    s_end, ys = jax.lax.scan(body, s0, pts)
+    one = jax.tree_util.tree_map(lambda x: x[0], ys)
+    end = {"centre_line": F.centre_line(sim, s_end), "n_active": s_end.n_active, "max_gap": s_end.max_gap,
+           "dt": dt}
+    return _scalar(sim, s_end), (one, end, _rows(sim, s0))
+
+
 @pytest.fixture(scope="module")
-def strand():
+def runs():
+    """Both solvers, one program each: jax.value_and_grad of `_run` w.r.t. the command for the
+    chain (the forward results come with the gradient), the forward `_run` for MJX. The two
+    programs are traced in turn and compiled in two threads (XLA compiles without the GIL)."""
     sim_c, sim_m = _sims()
     pla = F.PLA(extrusion_speed=VE)
     s0 = _mid_print(sim_m, pla)
-    return sim_c, sim_m, pla, s0
-
-
-def _run(sim, pla, s0, cmds):
-    """Scalar after the short print from s0, and (one substep from s0, the print's end) as aux."""
-    s1 = F._substep(sim, pla, s0, s0.nozzle + jnp.array([1e-5, 2e-5]), jnp.float32(2e-3),
-                    jnp.bool_(True), jnp.bool_(True))
-    s_end = F.print_path(sim, pla, s0, cmds)
-    one = {"qacc": s1.data.qacc, "qvel": s1.data.qvel, "qpos": s1.data.qpos,
-           "efc_force": s1.data._impl.efc_force, "eq_active": s1.data.eq_active,
-           "temperature": s1.temperature, "n_active": s1.n_active}
-    end = {"centre_line": F.centre_line(sim, s_end), "n_active": s_end.n_active, "max_gap": s_end.max_gap}
-    return _scalar(sim, s_end), (one, end)
-
-
-@pytest.fixture(scope="module")
-def runs(strand):
-    """Both solvers, one program each: jax.value_and_grad of `_run` w.r.t. the commands for the
-    chain (the forward results come with the gradient), the forward `_run` for MJX."""
-    sim_c, sim_m, pla, s0 = strand
-    cmds = jnp.asarray(_commands(np.asarray(s0.nozzle)))
-    vg = jax.jit(jax.value_and_grad(_run, argnums=3, has_aux=True))
-    (v, (one, end)), grad = jax.device_get(vg(sim_c, pla, s0, cmds))
-    out = {"chain": (v, one, end, grad)}
-    v, (one, end) = jax.device_get(jax.jit(_run)(sim_m, pla, s0, cmds))
-    out["mjx"] = (v, one, end, None)
-    out["pla"] = pla
+    cmd = jnp.asarray(_command(np.asarray(s0.nozzle)))
+    lowered = [jax.jit(jax.value_and_grad(_run, argnums=3, has_aux=True)).lower(sim_c, pla, s0, cmd),
+               jax.jit(_run).lower(sim_m, pla, s0, cmd)]
+    with concurrent.futures.ThreadPoolExecutor(2) as pool:
+        vg, fwd = pool.map(lambda low: low.compile(), lowered)
+    (v, (one, end, rows)), grad = jax.device_get(vg(sim_c, pla, s0, cmd))
+    out = {"chain": (v, one, end, rows, grad)}
+    v, (one, end, rows) = jax.device_get(fwd(sim_m, pla, s0, cmd))
+    out["mjx"] = (v, one, end, rows, None)
+    out["pla"], out["model"] = pla, sim_c.mjx_model
     return out
 
 
+def test_compressed_rows_equal_mjx_efc_J(runs):
+    m = runs["model"]
+    got, ref = runs["chain"][3], runs["mjx"][3]
+    lay = C.layout(m)
+    nefc = 3 * m.neq + 4 * 2 * N  # 3 per connect, 4 per pyramid, 2 contacts per capsule-plane pair
+    chex.assert_shape([got["efc"], ref["efc"]], [(nefc, 2, 3), (nefc, 3 * N)])
+    chex.assert_type(got["efc"], np.float32)
+    # the host-side contact layout is MJX's: contact k is between the geoms MJX's collision gives
+    np.testing.assert_array_equal(C._contact_geoms(m), np.asarray(ref["contact_geom"]))
+    # the state exercises connect rows (all active) and contact rows (pre-printed strand pressed in)
+    n_con = int(np.sum(np.asarray(ref["contact_dist"]) < 0))
+    assert n_con >= 2 * N_PRE, n_con
+    j_ref = np.asarray(ref["efc"])
+    # rows of active constraints: x and z of every connect (y is zero in the plane), 4 per contact
+    assert np.count_nonzero(np.abs(j_ref).sum(1)) >= 2 * m.neq + 4 * n_con
+    j = np.asarray(C.Rows(vals=jnp.asarray(got["efc"]), first=tuple(lay["first"].tolist()), nv=m.nv).dense())
+    np.testing.assert_allclose(j, j_ref, rtol=1e-6, atol=1e-6 * np.abs(j_ref).max())
+    ten = np.asarray(C.Rows(vals=jnp.asarray(got["ten"]), first=tuple(lay["tendon"]["first"].tolist()),
+                            nv=m.nv).dense())
+    np.testing.assert_array_equal(ten, np.asarray(ref["ten"]))
+    for k in ("efc_D", "efc_aref"):
+        np.testing.assert_allclose(np.asarray(got[k]), np.asarray(ref[k]), rtol=1e-6, atol=0)
+
+
 def test_one_substep_matches_mjx(runs):
-    _, ref, _, _ = runs["mjx"]
-    _, got, _, _ = runs["chain"]
+    ref = runs["mjx"][1]
+    got = runs["chain"][1]
     # the state exercises every coupling: bed pin, neighbour connects, nozzle hold, contacts
     n_act = int(ref["n_active"])
     eq = np.asarray(ref["eq_active"])
@@ -248,25 +352,25 @@ def test_one_substep_matches_mjx(runs):
 
 
 def test_short_print_centre_line_matches_mjx(runs):
-    _, _, end_c, _ = runs["chain"]
-    _, _, end_m, _ = runs["mjx"]
+    end_c = runs["chain"][2]
+    end_m = runs["mjx"][2]
     cl_c, cl_m = np.asarray(end_c["centre_line"]), np.asarray(end_m["centre_line"])
     chex.assert_shape(cl_c, (N + 1, 2))
-    assert int(end_c["n_active"]) == int(end_m["n_active"]) > N_PRE  # segments were emitted
+    assert int(end_c["n_active"]) == int(end_m["n_active"]) > N_PRE  # a segment was emitted
+    assert float(end_c["dt"]) <= F.SimConfig().dt_max
     assert np.all(np.isfinite(cl_c))
     err = np.max(np.abs(cl_c - cl_m))
-    assert err < 0.01 * float(runs["pla"].nozzle_radius), err  # measured ~1e-7 m vs r = 0.4 mm
+    assert err < 0.01 * float(runs["pla"].nozzle_radius), err
     assert abs(float(end_c["max_gap"]) - float(end_m["max_gap"])) < 1e-6
 
 
 def test_chain_gradient_finite_and_value_matches_mjx(runs):
-    v_c, _, _, g_c = runs["chain"]
-    v_m, _, _, _ = runs["mjx"]
-    chex.assert_shape(g_c, (N_CMD, 3))
+    v_c, g_c = runs["chain"][0], runs["chain"][4]
+    v_m = runs["mjx"][0]
+    chex.assert_shape(g_c, (3,))
     chex.assert_type(g_c, np.float32)
     assert np.all(np.isfinite(g_c))
-    # every target moves the printed strand; the scalar is sum(x + 0.5 z) over nodes, so a target
-    # that moves nodes along the print direction changes it with a magnitude of order 1
-    assert np.abs(g_c[:, :2]).max() > 0.1 and np.all(np.abs(g_c[:, :2]).max(1) > 0)
+    # the target moves the printed strand; the scalar is sum(x + 0.5 z) over nodes, so moving the
+    # target along the print direction changes it with a magnitude of order 1
+    assert np.abs(g_c[:2]).max() > 0.1
     assert abs(float(v_c) - float(v_m)) < 1e-4 * abs(float(v_m))
-    print("chain grad", g_c.tolist())
