@@ -9,14 +9,15 @@
 3. `chain_solver.step` equals `mjx.step` after one substep (qacc, qpos, qvel, constraint forces)
    in a state with bed contacts, the nozzle hold active and a hot-to-cold temperature profile,
    and after a short print (centre line vs the strand radius).
-4. `jax.grad` of a centre-line scalar through the short print with the chain solver is finite
-   and nonzero (its agreement with central differences is `tests/test_filament_grad.py`).
+4. Reverse mode through the compressed rows equals reverse mode through MJX's dense rows (the
+   gradient through a whole print with the chain solver, vs central differences, is
+   `tests/test_filament_grad.py`, which runs on the default solver, the chain).
 5. Non-chain models and constraint rows of unsupported types are refused with a ValueError
    that names the problem.
 
 Compiled programs are shared through one module-scoped fixture (N = 6, one command of 70
-substeps in one scan): one jax.value_and_grad program (chain) and one forward program (mjx),
-compiled in parallel, give every strand number, the constraint rows included.
+substeps in one scan): one program per solver, compiled in parallel, gives every strand number,
+the constraint rows and their gradients included.
 """
 
 import concurrent.futures
@@ -254,14 +255,28 @@ def _scalar(sim, state):
 
 def _rows(sim, s0):
     """Constraint and tendon rows of the pre-printed state with every connect active: the
-    compressed values (chain) or MJX's dense matrices (mjx)."""
+    compressed values (chain) or MJX's dense matrices (mjx); and the gradient w.r.t. qpos of
+    q -> v^T J^T D J v + u^T J^T aref (through kinematics, collision and the rows)."""
     m, d = sim.mjx_model, s0.data.replace(eq_active=jnp.ones_like(s0.data.eq_active))
-    if sim.cfg.solver == "chain":
-        d, efc, ten = C.fwd_position(m, d)
-        return {"efc": efc.vals, "ten": ten.vals, "efc_D": d._impl.efc_D, "efc_aref": d._impl.efc_aref}
-    d = forward.fwd_position(m, d)
-    return {"efc": d._impl.efc_J, "ten": d._impl.ten_J, "efc_D": d._impl.efc_D, "efc_aref": d._impl.efc_aref,
-            "contact_geom": d._impl.contact.geom, "contact_dist": d._impl.contact.dist}
+    v = jnp.asarray(np.random.default_rng(0).standard_normal(m.nv), jnp.float32)
+    u = jnp.roll(v, 1)
+
+    def quad(qpos):
+        dd = d.replace(qpos=qpos)
+        if sim.cfg.solver == "chain":
+            dd, efc, ten = C.fwd_position(m, dd)
+            jv, jt_aref = efc @ v, efc.T @ dd._impl.efc_aref
+            rows = {"efc": efc.vals, "ten": ten.vals}
+        else:
+            dd = forward.fwd_position(m, dd)
+            jv, jt_aref = dd._impl.efc_J @ v, dd._impl.efc_J.T @ dd._impl.efc_aref
+            rows = {"efc": dd._impl.efc_J, "ten": dd._impl.ten_J, "contact_geom": dd._impl.contact.geom,
+                    "contact_dist": dd._impl.contact.dist}
+        rows.update(efc_D=dd._impl.efc_D, efc_aref=dd._impl.efc_aref)
+        return jnp.sum(dd._impl.efc_D * jv * jv) + jnp.dot(u, jt_aref), rows
+
+    (value, rows), grad = jax.value_and_grad(quad, has_aux=True)(d.qpos)
+    return {**rows, "quad": value, "quad_grad": grad}
 
 
 def _run(sim, pla, s0, cmd):
@@ -288,28 +303,27 @@ def _run(sim, pla, s0, cmd):
 
 @pytest.fixture(scope="module")
 def runs():
-    """Both solvers, one program each: jax.value_and_grad of `_run` w.r.t. the command for the
-    chain (the forward results come with the gradient), the forward `_run` for MJX. The two
-    programs are traced in turn and compiled in two threads (XLA compiles without the GIL)."""
+    """Both solvers, one program each (`_run`), traced in turn and compiled in two threads (XLA
+    compiles without the GIL). The end-to-end gradient through a print with the chain solver is
+    `tests/test_filament_grad.py` (default solver: chain; vs central differences); a second
+    reverse-mode program of the whole print here would cost ~2.5x the forward compile."""
     sim_c, sim_m = _sims()
     pla = F.PLA(extrusion_speed=VE)
     s0 = _mid_print(sim_m, pla)
     cmd = jnp.asarray(_command(np.asarray(s0.nozzle)))
-    lowered = [jax.jit(jax.value_and_grad(_run, argnums=3, has_aux=True)).lower(sim_c, pla, s0, cmd),
-               jax.jit(_run).lower(sim_m, pla, s0, cmd)]
+    lowered = [jax.jit(_run).lower(sim, pla, s0, cmd) for sim in (sim_c, sim_m)]
     with concurrent.futures.ThreadPoolExecutor(2) as pool:
-        vg, fwd = pool.map(lambda low: low.compile(), lowered)
-    (v, (one, end, rows)), grad = jax.device_get(vg(sim_c, pla, s0, cmd))
-    out = {"chain": (v, one, end, rows, grad)}
-    v, (one, end, rows) = jax.device_get(fwd(sim_m, pla, s0, cmd))
-    out["mjx"] = (v, one, end, rows, None)
+        programs = list(pool.map(lambda low: low.compile(), lowered))
+    out = {}
+    for name, sim, prog in zip(("chain", "mjx"), (sim_c, sim_m), programs):
+        out[name] = jax.device_get(prog(sim, pla, s0, cmd))  # (scalar, (one, end, rows))
     out["pla"], out["model"] = pla, sim_c.mjx_model
     return out
 
 
 def test_compressed_rows_equal_mjx_efc_J(runs):
     m = runs["model"]
-    got, ref = runs["chain"][3], runs["mjx"][3]
+    got, ref = runs["chain"][1][2], runs["mjx"][1][2]
     lay = C.layout(m)
     nefc = 3 * m.neq + 4 * 2 * N  # 3 per connect, 4 per pyramid, 2 contacts per capsule-plane pair
     chex.assert_shape([got["efc"], ref["efc"]], [(nefc, 2, 3), (nefc, 3 * N)])
@@ -332,8 +346,8 @@ def test_compressed_rows_equal_mjx_efc_J(runs):
 
 
 def test_one_substep_matches_mjx(runs):
-    ref = runs["mjx"][1]
-    got = runs["chain"][1]
+    ref = runs["mjx"][1][0]
+    got = runs["chain"][1][0]
     # the state exercises every coupling: bed pin, neighbour connects, nozzle hold, contacts
     n_act = int(ref["n_active"])
     eq = np.asarray(ref["eq_active"])
@@ -352,8 +366,8 @@ def test_one_substep_matches_mjx(runs):
 
 
 def test_short_print_centre_line_matches_mjx(runs):
-    end_c = runs["chain"][2]
-    end_m = runs["mjx"][2]
+    end_c = runs["chain"][1][1]
+    end_m = runs["mjx"][1][1]
     cl_c, cl_m = np.asarray(end_c["centre_line"]), np.asarray(end_m["centre_line"])
     chex.assert_shape(cl_c, (N + 1, 2))
     assert int(end_c["n_active"]) == int(end_m["n_active"]) > N_PRE  # a segment was emitted
@@ -364,13 +378,19 @@ def test_short_print_centre_line_matches_mjx(runs):
     assert abs(float(end_c["max_gap"]) - float(end_m["max_gap"])) < 1e-6
 
 
-def test_chain_gradient_finite_and_value_matches_mjx(runs):
-    v_c, g_c = runs["chain"][0], runs["chain"][4]
-    v_m = runs["mjx"][0]
-    chex.assert_shape(g_c, (3,))
-    chex.assert_type(g_c, np.float32)
-    assert np.all(np.isfinite(g_c))
-    # the target moves the printed strand; the scalar is sum(x + 0.5 z) over nodes, so moving the
-    # target along the print direction changes it with a magnitude of order 1
-    assert np.abs(g_c[:2]).max() > 0.1
-    assert abs(float(v_c) - float(v_m)) < 1e-4 * abs(float(v_m))
+def test_rows_gradient_matches_mjx(runs):
+    """Reverse mode through the compressed rows (gathers, segment sums, the host layout) equals
+    reverse mode through MJX's dense rows: d/dqpos of v^T J^T D J v + u^T J^T aref."""
+    got, ref = runs["chain"][1][2], runs["mjx"][1][2]
+    g, g_ref = np.asarray(got["quad_grad"]), np.asarray(ref["quad_grad"])
+    chex.assert_shape(g, (3 * N,))
+    chex.assert_type(g, np.float32)
+    assert np.all(np.isfinite(g)) and np.abs(g_ref).max() > 0
+    np.testing.assert_allclose(float(got["quad"]), float(ref["quad"]), rtol=1e-5)
+    assert np.abs(g - g_ref).max() < 1e-4 * np.abs(g_ref).max(), np.abs(g - g_ref).max() / np.abs(g_ref).max()
+
+
+def test_print_value_matches_mjx(runs):
+    v_c, v_m = float(runs["chain"][0]), float(runs["mjx"][0])
+    assert np.isfinite(v_c)
+    assert abs(v_c - v_m) < 1e-4 * abs(v_m)
