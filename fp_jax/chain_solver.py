@@ -37,7 +37,15 @@ import mujoco
 import numpy as np
 from flax import struct
 from mujoco import mjx
-from mujoco.mjx._src import collision_driver, constraint, forward, math, smooth, solver, support
+from mujoco.mjx._src import (
+    collision_driver,
+    constraint,
+    forward,
+    math,
+    smooth,
+    solver,
+    support,
+)
 from mujoco.mjx._src.types import (
     ConeType,
     DisableBit,
@@ -265,7 +273,8 @@ class Rows:
         return self.dot(x)
 
     @property
-    def T(self):  # noqa: N802  (MJX writes efc_J.T @ force)
+    def T(self):
+        """For `rows.T @ f` (MJX's solver writes efc_J.T @ efc_force)."""
         return _RowsT(self)
 
 
@@ -585,7 +594,7 @@ def make_constraint(m, d, lay=None):
     inactive rows), with J built compressed: returns (d with efc_D, efc_aref, efc_pos, efc_margin,
     efc_frictionloss set, J as `Rows`). d._impl.efc_J is left as it came in (not materialised)."""
     lay = layout(m) if lay is None else lay
-    nb, dt = lay["nb"], d.qpos.dtype
+    dt = d.qpos.dtype
     parts = []  # (vals (r,2,3), pos_aref, pos_imp, invweight, solref (r,2), solimp (r,5), margin, frictionloss)
 
     c = lay["connect"]
@@ -604,7 +613,7 @@ def make_constraint(m, d, lay=None):
         pos_imp = jax.vmap(math.norm)(pos)
         invw = m.body_invweight0[c["b1"], 0] + m.body_invweight0[c["b2"], 0]
         a3 = active[:, None]
-        rep = lambda x: jnp.repeat(x * active.reshape((-1,) + (1,) * (x.ndim - 1)), 3, axis=0)  # noqa: E731
+        rep = lambda x: jnp.repeat(x * active.reshape((-1,) + (1,) * (x.ndim - 1)), 3, axis=0)
         parts.append((
             (vals * a3[:, :, None, None]).reshape(-1, 2, BLOCK),
             (pos * a3).reshape(-1),
@@ -637,7 +646,7 @@ def make_constraint(m, d, lay=None):
             invw = invw + f0 * f0 * invw
             invw = invw * 2 * f0 * f0 / m.opt.impratio
         nr = j.shape[1]
-        rep = lambda x: jnp.repeat(x, nr, axis=0)  # noqa: E731
+        rep = lambda x, nr=nr: jnp.repeat(x, nr, axis=0)
         parts.append((
             (j * active[:, None, None, None]).reshape(-1, 2, BLOCK),
             rep(pos * active), rep(pos), rep(invw), rep(solref), rep(solimp), rep(margin_c),
