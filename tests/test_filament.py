@@ -1,4 +1,6 @@
-"""Validation of the MJX strand model against theory (issue 2, tests 1-9) plus API checks.
+"""Validation of the MJX strand model against theory (issue 2, tests 2-6, 8) plus API checks;
+tests 1, 7 and 9's dt study are in test_filament_numerics.py (split so that the two halves run
+on two workers).
 
 Compiled programs are shared through module-scoped fixtures; the simulator is passed as a jit
 argument so builds that differ only in numbers (mass scale, material) reuse one compile.
@@ -9,27 +11,10 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
+from filament_prints import CFG, L_SEG, N, line_commands
+from filament_prints import print_and_settle as _print
 
 from fp_jax import filament as F
-
-N = 20
-L_SEG = 1.5e-3
-CFG = F.SimConfig(n_segments=N, segment_length=L_SEG, substeps=200)
-N_STEPS = 8
-SETTLE_SUBSTEPS = 1200  # 3 s at dt_max
-
-
-def line_commands(end_xz, v, n=N_STEPS):
-    p = np.stack([np.linspace(0, end_xz[0], n + 1), np.linspace(0, end_xz[1], n + 1)], -1)
-    return p, np.concatenate([p[1:], np.full((n, 1), v)], -1).astype(np.float32)
-
-
-@jax.jit
-def _print(sim, pla, start, cmds, settle_s):
-    """Print `cmds`, then settle for `settle_s` (traced; at most 3 s keeps dt <= dt_max)."""
-    s_end = F.print_path(sim, pla, F.init(sim, pla, start), cmds)
-    s_set = F.settle(sim, pla, s_end, settle_s, substeps=SETTLE_SUBSTEPS)
-    return s_end, s_set
 
 
 @pytest.fixture(scope="module")
@@ -64,6 +49,25 @@ def test_state_api_shapes(sim):
     chex.assert_type(nodes, jnp.float32)
     chex.assert_shape(F.segment_mask(s), (N,))
     assert not bool(F.segment_mask(s).any())
+
+
+def test_path_schedule_is_the_moves_then_the_settle(sim):
+    """A print's schedule: `substeps` equal substeps per move along the straight line from the
+    previous target at |dp| / v, then the settle (nozzle still, not extruding, not holding)."""
+    _, cmds = line_commands((0.004, 0.01), 0.008, n=3)
+    sched = jax.jit(lambda c: F.path_schedule(sim, jnp.zeros(2), c, 0.1))(cmds)
+    ks, n_settle = CFG.substeps, int(np.ceil(0.1 / CFG.dt_max))
+    chex.assert_shape(sched.points, (3 * ks + n_settle, 2))
+    chex.assert_shape((sched.dt, sched.extruding, sched.hold), (3 * ks + n_settle,))
+    chex.assert_type((sched.points, sched.dt, sched.extruding), (jnp.float32, jnp.float32, bool))
+    step_len = np.linalg.norm(cmds[0, :2]) / 0.008 / ks  # s; all moves are the same length
+    np.testing.assert_allclose(np.asarray(sched.dt[: 3 * ks]), step_len, rtol=1e-5)
+    np.testing.assert_allclose(np.asarray(sched.points[ks - 1 :: ks][:3]), cmds[:, :2], atol=1e-7)
+    np.testing.assert_allclose(np.asarray(sched.points[3 * ks :]), np.broadcast_to(cmds[-1, :2], (n_settle, 2)))
+    assert bool(sched.extruding[: 3 * ks].all() and sched.hold[: 3 * ks].all())
+    assert not bool(sched.extruding[3 * ks :].any() or sched.hold[3 * ks :].any())
+    with pytest.raises(ValueError, match=r"\(n, 3\)"):
+        F.path_schedule(sim, jnp.zeros(2), cmds[:, :2])
 
 
 def test_cooling_matches_newton_law(sim, lean_prints):
@@ -171,77 +175,3 @@ def test_mass_scale_does_not_change_result(sim):
     length = int(a.n_active) * L_SEG
     diff = np.abs(np.asarray(F.centre_line(sim, a)) - np.asarray(F.centre_line(sim_b, b))).max()
     assert diff < 0.01 * length, diff / length
-
-
-def test_halving_dt_changes_little(sim):
-    """Test 9 (second half): halving dt changes the final centre line by < 2% of its length."""
-    fine = F.build(F.SimConfig(**{**CFG.__dict__, "substeps": 2 * CFG.substeps}))
-    pla = F.PLA(extrusion_speed=0.012)
-    p, cmds = line_commands((0.008, 0.022), 0.012)
-    a = jax.device_get(_print(sim, pla, p[0], cmds, 3.0))[1]
-
-    @jax.jit
-    def fine_print(sim_, pla_, start, c, settle_s):
-        s = F.print_path(sim_, pla_, F.init(sim_, pla_, start), c)
-        return F.settle(sim_, pla_, s, settle_s, substeps=2 * SETTLE_SUBSTEPS)
-
-    b = jax.device_get(fine_print(fine, pla, p[0], cmds, 3.0))
-    length = int(a.n_active) * L_SEG
-    diff = np.abs(np.asarray(F.centre_line(sim, a)) - np.asarray(F.centre_line(fine, b))).max()
-    assert diff < 0.02 * length, diff / length
-    assert float(b.max_gap) < 0.01 * L_SEG
-
-
-def test_cold_cantilever_matches_beam_theory():
-    """Test 1: a solid horizontal strand clamped at one end sags w L^4 / (8 E I) at the tip (5%)."""
-    n = 40
-    # statics do not depend on the (numerical) mass scale; a large one keeps the soft connect
-    # constraints' shear compliance far below the bending sag being measured.
-    # The bending damper (tau_num) is raised to damp the slow beam mode of the heavy model within
-    # the settle time; neither mass nor damping enters the static deflection.
-    cfg = F.SimConfig(n_segments=n, segment_length=L_SEG, substeps=100, mass_scale=1e4, tau_num=0.5)
-    sim = F.build(cfg)
-    pla = F.PLA()
-    z0 = 0.02
-
-    @jax.jit
-    def run(sim_, pla_):
-        s = F.straight_strand(sim_, pla_, jnp.array([0.0, z0]), 0.0, n, pla_.t_air)
-        return F.settle(sim_, pla_, s, 4.0)
-
-    s = run(sim, pla)
-    tip = np.asarray(F.centre_line(sim, s))[-1]
-    r = pla.nozzle_radius
-    w = pla.density * pla.gravity * np.pi * r**2
-    ei = float(pla.modulus(pla.t_air)) * np.pi * r**4 / 4
-    length = n * L_SEG
-    theory = w * length**4 / (8 * ei)
-    sag = z0 - tip[1]
-    assert abs(sag - theory) / theory < 0.05, (sag, theory)
-    assert float(s.max_gap) < 0.01 * L_SEG
-
-
-def test_no_nan_random_commands_large_n():
-    """Test 7: no NaN/Inf for random commands inside workspace and speed limits, N = 200."""
-    n = 200
-    sim = F.build(F.SimConfig(n_segments=n, segment_length=1.0e-3, substeps=160))
-    pla = F.PLA(extrusion_speed=0.01)
-    rng = np.random.default_rng(0)
-    # random moves of up to 3 mm inside the workspace at 0.75-1.5 ve (the env's limits), so
-    # dt = |dp| / v / substeps stays <= dt_max
-    steps = rng.uniform(-1.0, 1.0, (8, 2)) * np.array([0.003, 0.0015]) + np.array([0.0, 0.0015])
-    pts = np.cumsum(steps, 0)
-    v = rng.uniform(0.75, 1.5, (8, 1)) * pla.extrusion_speed
-    cmds = np.concatenate([pts, v], -1).astype(np.float32)
-
-    @jax.jit
-    def run(sim_, pla_, c):
-        s = F.print_path(sim_, pla_, F.init(sim_, pla_, jnp.zeros(2)), c)
-        return F.settle(sim_, pla_, s, 0.4)  # s; long enough for the strand to fall onto the bed
-
-    s = run(sim, pla, cmds)
-    for leaf in jax.tree_util.tree_leaves(s):
-        if jnp.issubdtype(leaf.dtype, jnp.floating):
-            assert bool(jnp.isfinite(leaf).all())
-    assert int(s.n_active) > 10
-    assert not bool(s.dt_exceeded)
