@@ -6,7 +6,9 @@ plus a free settle (152 substeps), for a small strand (N = 8) that already has s
 (parked) segments and a segment emitted inside the differentiated horizon.
 
 One `jax.jacrev` of a 2-vector [after step 1, after 3 steps + settle] and one vmapped forward
-batch of +-eps perturbations are compiled once per module (module-scoped fixture).
+batch of +-eps perturbations (five step sizes each) are compiled once per module (module-scoped
+fixture); the horizon and its settle are one `filament.Schedule`, so each program holds one
+traced substep.
 
 Directional derivatives along the target are taken perpendicular to the motion, so that the
 nozzle's path length (which decides *when* a segment is emitted, a discrete event with no
@@ -30,6 +32,11 @@ LEAN = 0.7  # rad from vertical
 N_PRE = 8  # commands printed before the differentiated horizon (2 segments, 1.4 mm pending path)
 H = 3  # differentiated commands; a segment is emitted in the first and in the third
 SETTLE_S = 0.2  # s, free settle after the horizon (nozzle released, no extrusion)
+# Central differences are taken at FD_SCALES times each perturbation and their median is kept: the
+# long-horizon map has kinks (a contact or an active-set switch of the one-iteration solve) within
+# 1 % of some parameters, and one central difference that straddles a kink can be off by 40 %
+# (measured for viscosity at +0.5 %) where the others agree with the gradient to 0.2 %.
+FD_SCALES = (0.25, 0.5, 1.0, 2.0, 4.0)
 W = np.array([1.0, 0.5])  # the scalar: sum over centre-line nodes of x + 0.5 z (m)
 
 DIR = np.array([np.sin(LEAN), np.cos(LEAN)])
@@ -50,10 +57,13 @@ def pla_with(**kw):
 def outputs(sim, c, pla, s):
     """[scalar after the first command, scalar after all commands and the settle] (m), and
     (segments after the first command, dt_exceeded at the end) as aux."""
-    s1 = F.step(sim, pla, s, c[0])
-    s_end = F.settle(sim, pla, F.print_path(sim, pla, s1, c[1:]), SETTLE_S)
-    out = jnp.stack([jnp.sum(F.centre_line(sim, s1) * W), jnp.sum(F.centre_line(sim, s_end) * W)])
-    return out, (s1.n_active, s_end.dt_exceeded)
+    # The horizon and the settle are one schedule: one scan, the substep traced (and compiled) once.
+    sched = F.path_schedule(sim, s.nozzle, c, SETTLE_S)
+    scalar = lambda st: (jnp.sum(F.centre_line(sim, st) * W), st.n_active)  # noqa: E731
+    s_end, (trace, n_active) = F.run_schedule(sim, pla, s, sched, observe=scalar)
+    k1 = sim.cfg.substeps - 1  # the last substep of the first command
+    out = jnp.stack([trace[k1], jnp.sum(F.centre_line(sim, s_end) * W)])
+    return out, (n_active[k1], s_end.dt_exceeded)
 
 
 def _cases(pla):
@@ -86,13 +96,15 @@ def setup():
     cases = _cases(pla)
     cs, plas = [], []
     for dc, dp in cases:
-        for sgn in (1.0, -1.0):
-            cs.append(np.asarray(cmds) + sgn * dc)
-            plas.append(pla_with(**{k: getattr(pla, k) + sgn * v for k, v in dp.items()}))
+        for scale in FD_SCALES:
+            for sgn in (scale, -scale):
+                cs.append(np.asarray(cmds) + sgn * dc)
+                plas.append(pla_with(**{k: getattr(pla, k) + sgn * v for k, v in dp.items()}))
     plas = jax.tree_util.tree_map(lambda *x: jnp.asarray(np.array(x, np.float32)), *plas)
     vals, _ = jax.jit(jax.vmap(outputs, in_axes=(None, 0, 0, None)))(sim, jnp.asarray(np.stack(cs)), plas, pre)
-    vals = np.asarray(vals)
-    fd = [(vals[2 * i] - vals[2 * i + 1]) / 2.0 for i in range(len(cases))]  # per (dc, dp), not per unit
+    vals = np.asarray(vals).reshape(len(cases), len(FD_SCALES), 2, 2)  # case, scale, sign, output
+    central = (vals[:, :, 0] - vals[:, :, 1]) / (2.0 * np.asarray(FD_SCALES)[None, :, None])
+    fd = list(np.median(central, axis=1))  # per (dc, dp), not per unit
     g_cmd, g_pla = jac
     pred = [np.einsum("ohc,hc->o", np.asarray(g_cmd), dc)
             + sum(np.asarray(getattr(g_pla, k)) * v for k, v in dp.items()) for dc, dp in cases]
@@ -133,14 +145,15 @@ def test_one_step_matches_central_differences(setup):
 
 
 def test_long_horizon_matches_central_differences(setup):
-    """Three steps + 0.2 s settle (152 substeps): commands and material parameters against central
-    differences. Measured disagreement (2-core CPU, float32, chain solver): targets <= 0.5 %,
-    first speed 0.1 %, h_conv 2.6 %, viscosity, t_extrude, E_rubber <= 3 % (with mjx.step the
-    commands were off by up to 14 % and h_conv 20 %): the soft contact/constraint solve (one Newton
-    iteration, line search, active-set switches) makes the long-horizon map less smooth than one
-    step's. The last command's speed is not compared: the map is not smooth in it here (central
-    differences per unit speed of 1.2e-4 m at a 2e-4 m/s step and 6.8e-4 m at 5e-4 m/s; the
-    gradient, 3.5e-4, lies between)."""
+    """Three steps + 0.2 s settle (152 substeps): commands and material parameters against the
+    median central differences (FD_SCALES). Measured disagreement (2-core CPU, float32, chain
+    solver with compressed rows): targets <= 0.3 %, first speed 4.6 %, h_conv 6 %, viscosity
+    0.0 %, t_extrude 2.6 %, E_rubber 0.4 % (with mjx.step the commands were off by up to 14 % and
+    h_conv 20 %): the soft contact/constraint solve (one Newton iteration, line search,
+    active-set switches) makes the long-horizon map less smooth than one step's. The last
+    command's speed is not compared: the map is not smooth in it here (central differences per
+    unit speed of 1.2e-4 m at a 2e-4 m/s step and 6.8e-4 m at 5e-4 m/s; the gradient, 3.5e-4,
+    lies between)."""
     names = ["target 1", "target 2", "target 3", "speed 1", "speed 3"] + list(MATERIAL[:4])
     for name, p, f in zip(names, setup["pred"], setup["fd"]):
         print(f"{name:18s} grad {p[1]: .4e}  central diff {f[1]: .4e}")
@@ -148,4 +161,4 @@ def test_long_horizon_matches_central_differences(setup):
         if name == "speed 3":
             continue
         assert abs(f[1]) > 3e-8, name  # well above float32 round-off
-        np.testing.assert_allclose(p[1], f[1], rtol=0.3, err_msg=name)
+        np.testing.assert_allclose(p[1], f[1], rtol=0.15, err_msg=name)
