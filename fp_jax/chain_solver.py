@@ -339,10 +339,6 @@ def blocks_dense(rows, weight):
 # ----------------------------------------------------------------------------------------------
 
 
-def _numeric(m, name):
-    return collision_driver._numeric(m, name)
-
-
 def validate(m) -> None:
     """Raise ValueError naming the problem unless `m` (an mjx.Model or MjModel) is a chain of
     >= 2 world-child bodies of 3 slide/hinge dofs with only neighbour couplings, implicitfast,
@@ -424,7 +420,8 @@ def validate(m) -> None:
             raise ValueError(f"chain_solver: actuator {a} has transmission {TrnType(trn).name}; only joint")
 
     if not flags & DisableBit.CONTACT and not flags & DisableBit.CONSTRAINT:
-        if _numeric(m, "max_geom_pairs") > -1 or _numeric(m, "max_contact_points") > -1:
+        numeric = collision_driver._numeric
+        if numeric(m, "max_geom_pairs") > -1 or numeric(m, "max_contact_points") > -1:
             raise ValueError("chain_solver: max_geom_pairs / max_contact_points are not supported "
                              "(contacts must map to bodies statically)")
         gbody = np.asarray(m.geom_bodyid)
