@@ -242,6 +242,11 @@ def init(sim: Filament, pla: PLA, start_xz, key: jax.Array | None = None) -> Fil
     n = sim.cfg.n_segments
     start = jnp.asarray(start_xz, jnp.float32)
     d = mjx.make_data(sim.mjx_model)
+    if sim.cfg.solver == "chain":
+        # The chain solver never reads the dense Jacobians (chain_solver.step passes them through):
+        # carry them with zero columns, not (nefc, nv) + (ntendon, nv) floats per env (6.7 MB at N = 200).
+        d = d.tree_replace({"_impl.efc_J": jnp.zeros((d._impl.efc_J.shape[0], 0), d._impl.efc_J.dtype),
+                            "_impl.ten_J": jnp.zeros((d._impl.ten_J.shape[0], 0), d._impl.ten_J.dtype)})
     qpos = jnp.zeros(3 * n).at[0::3].set(jnp.arange(n) * 0.01).at[1::3].set(PARK_Z)
     d = d.replace(qpos=qpos, eq_active=jnp.zeros(d.eq_active.shape, bool))
     z = jnp.zeros(n)
