@@ -3,6 +3,9 @@
 For each plant (print speed ve, convection coefficient h) this prints the task with
   * the feedforward actions (episode 1 of every training),
   * every constant normalised correction c on a k^3 grid (a = a_r,t + scale * c at each step),
+  * every linear ramp on a k^3 grid (--ramp-grid k): c_t = (cx r_t, cz r_t, cv) with r_t rising
+    from 1/n to 1 over the n moves, i.e. a target offset that grows along the print (a pre-bent
+    path, the shape that pre-compensates a sag that grows towards the free end),
   * B random per-step correction sequences c_t ~ U[-1, 1]^3 (a crude search over open-loop plans),
   * optionally (--cem-iters K), a cross-entropy-method search over per-step plans: a Gaussian
     over c (n_steps, 3) starting at the feedforward (mean 0), P plans per iteration, refit to the
@@ -119,14 +122,31 @@ def run_cem(task, ve, h, correction_m, n_steps, iters, pop, n_elite, seed=0):
     }
 
 
-def run(task, ve, h_list, grid, n_random, correction_m, n_steps, seed=0):
+def ramp_plans(k: int, n_steps: int) -> np.ndarray:
+    """(k^3, n_steps, 3) linear-ramp plans: x and z corrections grow from 1/n to 1 of (cx, cz),
+    the speed correction cv is constant; (cx, cz, cv) on a k-point grid over [-1, 1]."""
+    g = np.linspace(-1.0, 1.0, k) if k > 1 else np.zeros(1)
+    r = np.arange(1, n_steps + 1, dtype=np.float32) / n_steps
+    out = [np.stack([cx * r, cz * r, np.full(n_steps, cv, np.float32)], -1) for cx, cz, cv in itertools.product(g, g, g)]
+    return np.stack(out).astype(np.float32)
+
+
+def _plan_row(prefix, k, avg, ri, mi, xi, plans):
+    return {f"{prefix}_plan": int(k), f"{prefix}_reward_mean": float(avg[k]), f"{prefix}_reward_final": float(ri[k, -1]),
+            f"{prefix}_dev_mean_mm": 1e3 * float(mi[k]), f"{prefix}_dev_max_mm": 1e3 * float(xi[k]),
+            f"{prefix}_c_first_last": [plans[k, 0].tolist(), plans[k, -1].tolist()]}
+
+
+def run(task, ve, h_list, grid, n_random, correction_m, n_steps, seed=0, ramp_grid=0):
     env = TASKS[task](n_steps=n_steps, ve=ve, correction_m=correction_m)
     base = env.make_params(filament.PLA(extrusion_speed=ve))
     g = np.linspace(-1.0, 1.0, grid) if grid > 1 else np.zeros(1)
     const = np.array(list(itertools.product(g, g, g)), np.float32)  # (k^3, 3)
     plans = np.repeat(const[:, None, :], n_steps, axis=1)
+    ramps = ramp_plans(ramp_grid, n_steps) if ramp_grid > 0 else np.zeros((0, n_steps, 3), np.float32)
     rnd = np.asarray(jax.random.uniform(jax.random.PRNGKey(seed), (n_random, n_steps, 3), minval=-1, maxval=1))
-    plans = np.concatenate([np.zeros((1, n_steps, 3), np.float32), plans, rnd]).astype(np.float32)
+    plans = np.concatenate([np.zeros((1, n_steps, 3), np.float32), plans, ramps, rnd]).astype(np.float32)
+    ramp_lo = 1 + len(const)
     P = plans.shape[0]
     hs = np.repeat(np.asarray(h_list, np.float32), P)
     cs = np.tile(plans, (len(h_list), 1, 1))
@@ -146,6 +166,11 @@ def run(task, ve, h_list, grid, n_random, correction_m, n_steps, seed=0):
         avg = ri.mean(1)
         k_const = 1 + int(np.argmax(avg[1 : 1 + len(const)]))
         k_best = int(np.argmax(avg))
+        final = np.nan_to_num(ri[:, -1], nan=-1.0)
+        extra = _plan_row("best_final", int(np.argmax(final)), avg, ri, mi, xi, plans)
+        if len(ramps):
+            k_ramp = ramp_lo + int(np.argmax(final[ramp_lo : ramp_lo + len(ramps)]))
+            extra |= _plan_row("best_ramp", k_ramp, avg, ri, mi, xi, plans)
         rows.append(
             {
                 "task": task, "ve_m_s": ve, "h_conv": float(h), "correction_m": correction_m,
@@ -154,9 +179,11 @@ def run(task, ve, h_list, grid, n_random, correction_m, n_steps, seed=0):
                 "best_const_c": plans[k_const, 0].tolist(), "best_const_reward_mean": float(avg[k_const]),
                 "best_const_dev_mean_mm": 1e3 * float(mi[k_const]),
                 "best_any_reward_mean": float(avg[k_best]), "best_any_dev_mean_mm": 1e3 * float(mi[k_best]),
-                "best_any_is_random": bool(k_best > len(const)),
+                "best_any_is_random": bool(k_best >= ramp_lo + len(ramps)),
+                "best_any_is_ramp": bool(ramp_lo <= k_best < ramp_lo + len(ramps)),
                 "n_plans": P, "nan_fraction": float(np.mean(~np.isfinite(avg))),
             }
+            | extra
         )
     return rows, wall, env.sim_config
 
@@ -168,6 +195,7 @@ def main(argv=None):
     ap.add_argument("--h-conv", type=float, nargs="+", default=[250.0], help="W/(m^2 K)")
     ap.add_argument("--grid", type=int, default=3, help="points per axis of the constant-correction grid")
     ap.add_argument("--random", type=int, default=16, help="random per-step correction plans")
+    ap.add_argument("--ramp-grid", type=int, default=0, help="points per axis of the linear-ramp grid (0: none)")
     ap.add_argument("--correction-m", type=float, default=0.002)
     ap.add_argument("--n-steps", type=int, default=10)
     ap.add_argument("--cem-iters", type=int, default=0, help="CEM iterations (0: grid/random only)")
@@ -198,17 +226,21 @@ def main(argv=None):
         out.write_text(json.dumps({"device": str(jax.devices()[0]), "cem_rows": allrows}, indent=2))
         print("wrote", out)
         return
-    hdr = f"{'ve mm/s':>7} {'h':>5} | {'ff R':>6} {'ff dev mm':>9} | {'const R':>7} {'gain':>6} | {'best R':>6} {'gain':>6} {'dev mm':>6}"
+    hdr = (f"{'ve mm/s':>7} {'h':>5} | {'ff R':>6} {'final':>6} {'ff dev mm':>11} | {'const R':>7} {'gain':>6} | "
+           f"{'best R':>6} {'gain':>6} {'dev mm':>6} | {'best final':>10} {'its R':>6} {'dev mm':>11}")
     for ve in a.ve:
-        rows, wall, sc = run(a.task, ve, a.h_conv, a.grid, a.random, a.correction_m, a.n_steps)
+        rows, wall, sc = run(a.task, ve, a.h_conv, a.grid, a.random, a.correction_m, a.n_steps, ramp_grid=a.ramp_grid)
         print(f"[{a.task}] ve {1e3 * ve:g} mm/s: N={sc.n_segments}, {sc.substeps} substeps/move, "
               f"{rows[0]['n_plans'] * len(rows)} rollouts in {wall:.1f} s (incl. compile)")
         print(hdr)
         for r in rows:
             r["wall_s"] = wall
-            print(f"{1e3 * ve:7.1f} {r['h_conv']:5.0f} | {r['ff_reward_mean']:6.3f} {r['ff_dev_mean_mm']:4.2f}/{r['ff_dev_max_mm']:4.2f} | "
+            print(f"{1e3 * ve:7.1f} {r['h_conv']:5.0f} | {r['ff_reward_mean']:6.3f} {r['ff_reward_final']:6.3f} "
+                  f"{r['ff_dev_mean_mm']:5.2f}/{r['ff_dev_max_mm']:5.2f} | "
                   f"{r['best_const_reward_mean']:7.3f} {r['best_const_reward_mean'] / r['ff_reward_mean'] - 1:+6.1%} | "
-                  f"{r['best_any_reward_mean']:6.3f} {r['best_any_reward_mean'] / r['ff_reward_mean'] - 1:+6.1%} {r['best_any_dev_mean_mm']:6.2f}")
+                  f"{r['best_any_reward_mean']:6.3f} {r['best_any_reward_mean'] / r['ff_reward_mean'] - 1:+6.1%} {r['best_any_dev_mean_mm']:6.2f} | "
+                  f"{r['best_final_reward_final']:10.3f} {r['best_final_reward_mean']:6.3f} "
+                  f"{r['best_final_dev_mean_mm']:5.2f}/{r['best_final_dev_max_mm']:5.2f}")
         allrows += rows
     out = Path(a.out)
     out.parent.mkdir(parents=True, exist_ok=True)
