@@ -1,0 +1,166 @@
+"""Iterative learning control (ILC) of the feedforward targets from the settled camera image.
+
+A print is repeated; after each one the camera's state vector of the settled strand (the
+1-based centre column per image row, 0 = empty; see fp_jax.raster / fp_jax.vision) is turned
+back into a polyline in metres, the point of that polyline at the arc length where move t's
+target P_t lies on the desired curve is compared with P_t, and the target offset of move t is
+moved against the error:
+
+    o_{k+1,t} = clip(o_{k,t} - gain * (Q_k(s_t) - P_t), -o_max, o_max)
+
+Matching by arc length (not by height) follows the material: what move t extruded ends at arc
+length s_t from the bed whatever the strand did afterwards, so a tip that droops is compared
+with where it should be, not with the curve at its new height. This is the classic repetitive-
+task pre-compensation (Arimoto-style "P-type" ILC on the settled shape); it converges when
+gain x (offset -> settled position) is in (0, 2). All functions are pure and jittable;
+`make_ilc(env, n_prints)` gives a whole run of repeated prints as one program that vmaps over
+plants and gains.
+"""
+
+from __future__ import annotations
+
+import jax
+import jax.numpy as jnp
+from flax import struct
+
+from fp_jax import curves
+from fp_jax.camera import Camera, unproject
+
+STATE_EMPTY_BELOW = 0.5  # a soft state value below this is an empty row
+
+
+def observed_polyline(state: jax.Array, camera: Camera):
+    """Settled strand as seen by the camera: (points (H, 2) m ordered from the bottom row up,
+    valid (H,) bool). Rows without filament are left out (moved to the end, invalid)."""
+    H = camera.height
+    state = jnp.asarray(state, jnp.float32)
+    rows = jnp.arange(H - 1, -1, -1)  # bottom (low z) first
+    s = state[rows]
+    ok = s > STATE_EMPTY_BELOW
+    uv = jnp.stack([s - 1.0, rows.astype(jnp.float32)], -1)
+    pts = unproject(camera, uv)
+    order = jnp.argsort(~ok, stable=True)  # valid rows first, bottom-up order kept
+    return pts[order], ok[order]
+
+
+def point_at_arc_length(points: jax.Array, valid: jax.Array, s: jax.Array, origin: jax.Array):
+    """Point(s) at arc length s (m) along the valid prefix of `points`, measured from the valid
+    point nearest to `origin` (2,) m (the bed point P_0: the lowest image row of a strand is its
+    rounded end, about a radius below the bed point); clamped to the last valid point. Returns
+    (..., 2) and the length (m) from that anchor to the last valid point."""
+    seg = jnp.linalg.norm(points[1:] - points[:-1], axis=-1)
+    seg = jnp.where(valid[1:] & valid[:-1], seg, 0.0)
+    cum = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])
+    d0 = jnp.where(valid, jnp.linalg.norm(points - origin, axis=-1), jnp.inf)
+    s0 = cum[jnp.argmin(d0)]
+    length = cum[-1] - s0
+    s = s0 + jnp.clip(s, 0.0, length)
+    x = jnp.interp(s, cum, points[:, 0])
+    z = jnp.interp(s, cum, points[:, 1])
+    return jnp.stack([x, z], -1), length
+
+
+def target_arc_lengths(P: jax.Array) -> jax.Array:
+    """(n,) arc length (m) from P_0 to each move's target P_1 .. P_n along the sampled curve."""
+    return jnp.cumsum(jnp.linalg.norm(P[1:] - P[:-1], axis=-1))
+
+
+def settled_errors(state: jax.Array, camera: Camera, P: jax.Array):
+    """(n, 2) m: where the material of move t settled (seen by the camera) minus its target P_t.
+
+    The state holds one column per row, so a part that droops back below the visible strand
+    (a folded tip) is not seen, and the seen polyline is shorter than the strand. Moves whose
+    arc length lies beyond it are given the error of the last move that is seen (rather than
+    the clamped end point's, which would point the wrong way). An image with fewer than two
+    filament rows, or with no move seen, gives NaN errors, which `next_print` refuses to apply."""
+    pts, ok = observed_polyline(state, camera)
+    s_t = target_arc_lengths(P)
+    q, length = point_at_arc_length(pts, ok, s_t, P[0])
+    e = q - P[1:]
+    n_seen = jnp.sum(s_t <= length)  # s_t increases, so the seen moves are a prefix
+    e = e[jnp.minimum(jnp.arange(s_t.shape[0]), jnp.maximum(n_seen - 1, 0))]
+    good = (jnp.sum(ok) >= 2) & (n_seen >= 1)
+    return jnp.where(good, e, jnp.nan)
+
+
+def make_episode(env):
+    """Jittable print of `env`'s task with target offsets (n, 2) m and a speed factor () on the
+    feedforward actions: (per-step Eq. 12 values (n,), settled state vector (H,), settled centre
+    line's mean and max distance from the curve (m; simulator ground truth, for the record: the
+    controller sees the camera state only), any step diverged ())."""
+    poly = curves.dense_polyline(env.curve)
+
+    def episode(params, offsets, speed_factor):
+        def body(s, o):
+            a = env.feedforward(s)
+            s2 = env.step(s, jnp.concatenate([a[:2] + o, a[2:] * speed_factor]))
+            return s2, (s2.info["corr"], s2.info["diverged"])
+
+        s, (corr, div) = jax.lax.scan(body, env.reset(jax.random.PRNGKey(0), params), offsets)
+        d = curves.distance_to_polyline(s.info["nodes"][1:], poly)
+        m = s.info["mask"]
+        dev_mean = jnp.sum(jnp.where(m, d, 0.0)) / jnp.maximum(jnp.sum(m), 1)
+        return corr, s.info["state"], dev_mean, jnp.max(jnp.where(m, d, 0.0)), jnp.any(div)
+
+    return episode
+
+
+@struct.dataclass
+class ILCState:
+    """What the controller carries between prints (m; gain dimensionless)."""
+
+    offsets: jax.Array  # (n, 2) target offsets of the next print
+    best_offsets: jax.Array  # (n, 2) offsets of the best print so far
+    best_errors: jax.Array  # (n, 2) camera-seen errors of that print
+    best_error: jax.Array  # () its mean seen error (inf before the first print)
+    gain: jax.Array  # () current learning gain
+
+    @classmethod
+    def init(cls, n_steps: int, gain) -> "ILCState":
+        z = jnp.zeros((n_steps, 2), jnp.float32)
+        return cls(z, z, z, jnp.float32(jnp.inf), jnp.asarray(gain, jnp.float32))
+
+
+def next_print(c: ILCState, errors: jax.Array, diverged, max_offset_m, backoff: float = 0.5):
+    """The controller's step after a print with `c.offsets` that the camera saw with `errors`
+    (n, 2) m: (next state, mean seen error (m; inf for a failed print or image)).
+
+    Safeguard (camera only): a print that is not better than the best so far (by mean seen
+    error) sends the next offsets back to the best print's, stepped by its errors with the gain
+    times `backoff`. A per-row state misreads a strand that folds back over itself (a collapsing
+    semicircle top), and a full step on such a reading can make the print worse."""
+    err = jnp.mean(jnp.linalg.norm(errors, axis=-1))
+    err = jnp.where(jnp.isfinite(err) & ~jnp.asarray(diverged), err, jnp.inf)
+    better = err < c.best_error
+    best_off = jnp.where(better, c.offsets, c.best_offsets)
+    best_e = jnp.where(better, jnp.nan_to_num(errors), c.best_errors)
+    g = jnp.where(better, c.gain, c.gain * backoff)
+    new = jnp.clip(best_off - g * best_e, -max_offset_m, max_offset_m)
+    return ILCState(new, best_off, best_e, jnp.minimum(err, c.best_error), g), err
+
+
+def make_ilc(env, n_prints: int, backoff: float = 0.5):
+    """`run(params, gain, max_offset_m, speed_factor) -> metrics` of n_prints repeated prints,
+    print 1 the feedforward one, each followed by `next_print`, as one `lax.scan` (jit / vmap it).
+
+    Metrics have a leading (n_prints,) axis: reward_mean, reward_final (Eq. 12), dev_mean_m,
+    dev_max_m (ground truth, for the record), diverged, seen_error_mean_m, seen_error_max_m (what
+    the camera saw), gain (used for the step after that print), offsets_m (n_prints, n, 2)."""
+    episode = make_episode(env)
+
+    def run(params, gain, max_offset_m, speed_factor):
+        def one(c, _):
+            corr, state, dmean, dmax, div = episode(params, c.offsets, speed_factor)
+            e = settled_errors(state, params.camera, params.points)
+            c2, err = next_print(c, e, div, max_offset_m, backoff)
+            m = {
+                "reward_mean": jnp.mean(corr), "reward_final": corr[-1], "dev_mean_m": dmean, "dev_max_m": dmax,
+                "diverged": div, "seen_error_mean_m": err, "seen_error_max_m": jnp.max(jnp.linalg.norm(e, axis=-1)),
+                "gain": c2.gain, "offsets_m": c.offsets,
+            }
+            return c2, m
+
+        _, metrics = jax.lax.scan(one, ILCState.init(env.n_steps, gain), None, length=n_prints)
+        return metrics
+
+    return run
