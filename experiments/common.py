@@ -47,6 +47,9 @@ class ExperimentConfig:
     actor_l2: float = ddpg.Hyper.actor_l2
     twin: float = ddpg.Hyper.twin
     updates_per_step: int = 16
+    ilc_prints: int = 0  # > 0: first learn the feedforward targets by ILC from the camera (fp_jax.ilc)
+    ilc_gain: float = 0.5
+    ilc_max_offset_m: float = 0.01  # largest ILC target offset per axis, m
     out: str = "runs"
 
     def hyper(self) -> ddpg.Hyper:
@@ -65,6 +68,8 @@ def parse(defaults: ExperimentConfig, argv=None) -> ExperimentConfig:
     cfg = ExperimentConfig(**{f.name: getattr(ns, f.name) for f in dataclasses.fields(defaults)})
     if cfg.seeds < 1 or cfg.episodes < 1:
         p.error("--seeds and --episodes must be >= 1")
+    if cfg.ilc_prints < 0 or not 0.0 < cfg.ilc_gain < 2.0 or cfg.ilc_max_offset_m <= 0:
+        p.error("need --ilc-prints >= 0, 0 < --ilc-gain < 2 and --ilc-max-offset-m > 0")
     return cfg
 
 
@@ -79,6 +84,25 @@ def feedforward_episode(env, params):
     return corr, s
 
 
+def ilc_feedforward(cfg: ExperimentConfig, env, params):
+    """`cfg.ilc_prints` prints of iterative learning control (fp_jax.ilc, camera only); returns
+    params whose feedforward targets carry the offsets of the best print (by camera-seen error)
+    and a summary. DDPG then learns its corrections on top of these a_r,t (Eq. 9)."""
+    from fp_jax import ilc
+
+    m = jax.device_get(jax.jit(ilc.make_ilc(env, cfg.ilc_prints))(params, cfg.ilc_gain, cfg.ilc_max_offset_m, 1.0))
+    for k in range(cfg.ilc_prints):
+        print(f"[{cfg.name}] ILC print {k + 1}: average episode reward {m['reward_mean'][k]:.4f}, settled final-step "
+              f"reward {m['reward_final'][k]:.4f}, settled distance from the curve {1e3 * m['dev_mean_m'][k]:.2f} / "
+              f"{1e3 * m['dev_max_m'][k]:.2f} mm (mean / max)", flush=True)
+    best = int(np.argmin(m["seen_error_mean_m"]))
+    offsets = np.asarray(m["offsets_m"][best])
+    params = params.replace(feedforward=params.feedforward.at[:, :2].add(offsets))
+    finite = lambda v: np.where(np.isfinite(v), v, np.nan).tolist()  # noqa: E731  (inf: a failed print)
+    summary = {k: finite(np.asarray(v, float)) for k, v in m.items()} | {"best_print": best + 1}
+    return params, summary
+
+
 def run(cfg: ExperimentConfig, make_env) -> dict:
     enable_compilation_cache()
     out = Path(cfg.out) / cfg.name
@@ -87,6 +111,9 @@ def run(cfg: ExperimentConfig, make_env) -> dict:
     from fp_jax import filament
 
     params = env.make_params(filament.PLA(extrusion_speed=cfg.ve, h_conv=cfg.h_conv))
+    ilc_summary = None
+    if cfg.ilc_prints > 0:
+        params, ilc_summary = ilc_feedforward(cfg, env, params)
     tcfg = train.TrainConfig(n_episodes=cfg.episodes, max_updates_per_step=cfg.updates_per_step)
     hyper = cfg.hyper()
     train_fn = train.make_train(tcfg, env)
@@ -124,6 +151,7 @@ def run(cfg: ExperimentConfig, make_env) -> dict:
         "episode_final_reward": finals.tolist(),
         "median_gain_last_vs_first": gain,
         "feedforward_noise_free": {"reward_mean": ff_mean, "final_reward": ff_final},
+        "ilc": ilc_summary,  # None, or the ILC prints that set the feedforward targets above
         "learned_policy_noise_free": {"reward_mean": g_mean.tolist(), "final_reward": g_final.tolist()},
         "median_gain_learned_vs_feedforward": float(np.median(g_mean) / ff_mean - 1.0),
         "diverged_fraction": float(np.mean(np.asarray(metrics["diverged"]))),
@@ -143,7 +171,7 @@ def run(cfg: ExperimentConfig, make_env) -> dict:
     loop.save_policy((out / "policy").resolve(), jax.tree_util.tree_map(lambda x: x[0], policies), {"experiment": cfg.name})
     print(f"[{cfg.name}] average episode reward, episode {cfg.episodes} vs 1: {1 + gain:.3f}x (median over seeds; "
           f"training episodes, with exploration noise)", flush=True)
-    print(f"[{cfg.name}] noise-free: feedforward {ff_mean:.4f} (settled final step {ff_final:.4f}); learned policy "
+    print(f"[{cfg.name}] noise-free: {'ILC-learnt ' if ilc_summary else ''}feedforward {ff_mean:.4f} (settled final step {ff_final:.4f}); learned policy "
           f"{np.median(g_mean):.4f} (final {np.median(g_final):.4f}), {summary['median_gain_learned_vs_feedforward']:+.1%} "
           f"median over seeds; diverged prints {summary['diverged_fraction']:.0%}", flush=True)
     print(f"[{cfg.name}] wall {wall:.0f} s including compile; wrote {out}/metrics.json and figures", flush=True)

@@ -108,3 +108,21 @@ def test_ilc_removes_the_sag_of_the_leaning_line():
     assert final[2] > final[0] + 0.2  # and the settled image scores much higher (Eq. 12)
     assert float(m["dev_max_m"][2]) < 0.5 * float(m["dev_max_m"][0])
     np.testing.assert_array_equal(np.asarray(m["gain"]), 0.5)  # every print was better: no back-off
+
+
+def test_experiments_ilc_feedforward_moves_the_targets_by_the_best_print():
+    from experiments.common import ExperimentConfig, ilc_feedforward
+
+    env = env_lib.PrintEnv(
+        curve=curves.leaning_line(end=(0.004, 0.012)), n_steps=3, settle_s=1.0, correction_m=5e-4, v_min_frac=0.9
+    )
+    params = env.make_params()
+    cfg = ExperimentConfig(name="t", ilc_prints=2, ilc_max_offset_m=1e-3)
+    p2, summary = ilc_feedforward(cfg, env, params)
+    seen = np.asarray(summary["seen_error_mean_m"])
+    assert summary["best_print"] == int(np.argmin(seen)) + 1
+    moved = np.asarray(p2.feedforward - params.feedforward)
+    np.testing.assert_allclose(moved[:, :2], np.asarray(summary["offsets_m"])[summary["best_print"] - 1], atol=1e-9)
+    np.testing.assert_array_equal(moved[:, 2], 0.0)  # speeds stay the feedforward's
+    assert np.all(np.abs(moved) <= 1e-3 + 1e-9)
+    np.testing.assert_array_equal(np.asarray(summary["offsets_m"])[0], 0.0)
