@@ -36,7 +36,7 @@ from fp_jax import curves, filament
 from fp_jax import env as env_mod
 from fp_jax.jax_setup import enable_compilation_cache
 
-TASKS = {"semicircle": env_mod.semicircle_env, "straight_line": env_mod.straight_line_env}
+TASKS = env_mod.TASKS
 
 
 def rollout(env, params, corrections, with_training_reward=False):

@@ -88,13 +88,12 @@ def ilc_feedforward(cfg: ExperimentConfig, env, params):
     """`cfg.ilc_prints` prints of iterative learning control (fp_jax.ilc, camera only); returns
     params whose feedforward targets carry the offsets of the best print (by camera-seen error)
     and a summary. DDPG then learns its corrections on top of these a_r,t (Eq. 9)."""
+    from experiments.ilc import describe_print
     from fp_jax import ilc
 
     m = jax.device_get(jax.jit(ilc.make_ilc(env, cfg.ilc_prints))(params, cfg.ilc_gain, cfg.ilc_max_offset_m, 1.0))
     for k in range(cfg.ilc_prints):
-        print(f"[{cfg.name}] ILC print {k + 1}: average episode reward {m['reward_mean'][k]:.4f}, settled final-step "
-              f"reward {m['reward_final'][k]:.4f}, settled distance from the curve {1e3 * m['dev_mean_m'][k]:.2f} / "
-              f"{1e3 * m['dev_max_m'][k]:.2f} mm (mean / max)", flush=True)
+        print(describe_print(f"{cfg.name} ILC", m, k), flush=True)
     best = int(np.argmin(m["seen_error_mean_m"]))
     offsets = np.asarray(m["offsets_m"][best])
     params = params.replace(feedforward=params.feedforward.at[:, :2].add(offsets))

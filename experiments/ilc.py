@@ -26,7 +26,15 @@ from fp_jax import filament, ilc  # noqa: E402
 from fp_jax import env as env_mod  # noqa: E402
 from fp_jax.jax_setup import enable_compilation_cache  # noqa: E402
 
-TASKS = {"straight_line": env_mod.straight_line_env, "semicircle": env_mod.semicircle_env}
+TASKS = env_mod.TASKS
+
+
+def describe_print(name: str, m, k: int) -> str:
+    """One log line for print k (0-based) of `fp_jax.ilc.make_ilc`'s metrics `m` (host arrays)."""
+    return (f"[{name}] print {k + 1:2d}: average episode reward {m['reward_mean'][k]:.4f}, settled final-step reward "
+            f"{m['reward_final'][k]:.4f}, settled distance from the curve {1e3 * m['dev_mean_m'][k]:.2f} / "
+            f"{1e3 * m['dev_max_m'][k]:.2f} mm (mean / max), camera-seen error {1e3 * m['seen_error_mean_m'][k]:.2f} mm "
+            f"(mean), next gain {m['gain'][k]:.3g}" + (" DIVERGED" if m["diverged"][k] else ""))
 
 
 def main(argv=None):
@@ -67,9 +75,7 @@ def main(argv=None):
             "offsets_mm": (1e3 * np.asarray(m["offsets_m"][k])).tolist(),
         }
         rows.append(r)
-        print(f"[{name}] print {k + 1:2d}: average episode reward {r['reward_mean']:.4f}, settled final-step reward "
-              f"{r['reward_final']:.4f}, settled distance from the curve {r['dev_mean_mm']:.2f} / {r['dev_max_mm']:.2f} mm "
-              f"(mean / max), camera-seen error {r['seen_error_mean_mm']:.2f} mm (mean), next gain {r['next_gain']:.3g}" + (" DIVERGED" if r["diverged"] else ""))
+        print(describe_print(name, m, k))
     out = Path(a.out) / name
     out.mkdir(parents=True, exist_ok=True)
     summary = {"config": vars(a), "device": str(jax.devices()[0]), "wall_s": wall, "prints": rows}

@@ -138,12 +138,12 @@ def main(argv: Sequence[str] | None = None) -> dict:
     # Multi-host first: jax.distributed.initialize must run before any JAX computation.
     sweep.initialize_distributed(cfg.coordinator_address, cfg.num_processes, cfg.process_id)
     from fp_jax import filament
-    from fp_jax.env import semicircle_env, straight_line_env
+    from fp_jax.env import TASKS as ENVS
     from fp_jax.jax_setup import enable_compilation_cache
 
     enable_compilation_cache()
     ve = cfg.ve if cfg.ve > 0 else TASK_VE[cfg.task]
-    env = {"semicircle": semicircle_env, "straight_line": straight_line_env}[cfg.task](n_steps=cfg.n_steps, ve=ve)
+    env = ENVS[cfg.task](n_steps=cfg.n_steps, ve=ve)
     params = env.make_params(filament.PLA(extrusion_speed=ve, h_conv=cfg.h_conv))
     return report(cfg, axes, env, params)
 

@@ -257,3 +257,7 @@ def straight_line_env(**kw) -> PrintEnv:
 
 def semicircle_env(**kw) -> PrintEnv:
     return PrintEnv(curve=curves.semicircle(), **kw)
+
+
+TASKS = {"semicircle": semicircle_env, "straight_line": straight_line_env}
+"""The built-in tasks by name (the experiments' and benchmarks' --task choices)."""
