@@ -12,6 +12,12 @@ Writes benchmarks/results/sysid_<split>_<task>_<tag>.json.
 
     python -m benchmarks.sysid_plants --split heldout --plants 12 --task straight_line
     python -m benchmarks.sysid_plants --split train --plants 2 --quick     # 2-core CPU
+    python -m benchmarks.sysid_plants --case rendered    # tests/test_sysid.py's case, timed
+
+`--case rendered`: the identification of `tests/test_sysid.py::rendered` (a 17 mm leaning line,
+4 moves, 1 s settle; h_conv 95, viscosity 4500, T_extrude 206, fitted from the nominal plant)
+with its trace, compile and run times apart and the report; writes
+benchmarks/results/sysid_rendered_<tag>.json.
 """
 
 from __future__ import annotations
@@ -23,6 +29,7 @@ from pathlib import Path
 
 import jax
 import jax.numpy as jnp
+import numpy as np
 
 from experiments.cli import parse
 from fp_jax.jax_setup import enable_compilation_cache
@@ -44,7 +51,8 @@ class SysIdBenchConfig:
     starts: int = 3  # Levenberg-Marquardt starts per plant
     iterations: int = 8  # Levenberg-Marquardt iterations
     tolerance: float = 0.10  # relative error that counts as recovered
-    quick: bool = False  # 2-core CPU: 6 moves, 3 s settle, screen 4, 1 start, 5 iterations
+    quick: bool = False  # 2-core CPU: 6 moves, 3 s settle, screen 4, 2 starts, 5 fan rounds
+    case: str = "plants"  # plants (the plant set) or rendered (tests/test_sysid.py's case, timed)
     seed: int = 0
     tag: str | None = None  # results file suffix (default: the backend)
     out_dir: str = "benchmarks/results"
@@ -54,6 +62,8 @@ class SysIdBenchConfig:
             raise ValueError(f"--task must be one of {', '.join(TASKS)}, got {self.task!r}")
         if self.split not in plants.SPLITS:
             raise ValueError(f"--split must be one of {plants.SPLITS}, got {self.split!r}")
+        if self.case not in ("plants", "rendered"):
+            raise ValueError(f"--case must be plants or rendered, got {self.case!r}")
         if self.plants < 1 or not 0 < self.tolerance < 1:
             raise ValueError("need --plants >= 1 and 0 < --tolerance < 1")
         return self
@@ -66,13 +76,73 @@ def plant_set(split: str, n: int) -> list[dict]:
     return [{k: float(x[i]) for k, x in v.items()} for i in range(n)]
 
 
+RENDERED_TRUTH = {"h_conv": 95.0, "viscosity_extrude": 4500.0, "t_extrude": 206.0}
+"""The hidden plant of tests/test_sysid.py's case (the rest nominal)."""
+
+
+def rendered_case(starts: int = 2, iterations: int = 8):
+    """(env, nominal params, hidden params, the env's print record, config, model) of
+    tests/test_sysid.py's case; the model covers the print's own path (all the fit needs)."""
+    from fp_jax import sim
+    from fp_jax.task import curves
+    from fp_jax.task.env import PrintEnv
+
+    env = PrintEnv(curve=curves.straight_line((0.006, 0.016)), n_steps=4, ve=0.01, settle_s=1.0)
+    nominal = env.make_params(sim.PLA(extrusion_speed=0.01, h_conv=150.0))
+    hidden = nominal.replace(pla=nominal.pla.replace(**RENDERED_TRUTH))
+    rec = jax.device_get(jax.jit(lambda p: rollout.print_record(env, p, env.feedforward))(hidden))
+    cfg = sysid.SysIdConfig(screen=4, starts=starts, iterations=iterations)
+    length = float(model_print.path_length(nominal.points[0], rec.actions))
+    model = model_print.make_model(env, 1.02 * length, chunk=32)
+    return env, nominal, hidden, rec, cfg, model
+
+
+def timed_rendered(a: SysIdBenchConfig, argv):
+    """--case rendered: trace, compile and run of the identification apart, and the report."""
+    t0 = time.time()
+    _, nominal, hidden, rec, cfg, model = rendered_case(a.starts, a.iterations)
+    t_print = time.time() - t0
+    traces = (jnp.asarray(rec.trace_px)[None], jnp.asarray(rec.trace_valid)[None])
+    args = (nominal, nominal.pla, jnp.asarray(rec.actions)[None], jnp.asarray(rec.states)[None],
+            jax.random.PRNGKey(a.seed), traces)
+    t0 = time.time()
+    lowered = jax.jit(sysid.make_identify(model, cfg)).lower(*args)
+    t_trace = time.time() - t0
+    t0 = time.time()
+    compiled = lowered.compile()
+    t_compile = time.time() - t0
+    t0 = time.time()
+    fit = jax.device_get(compiled(*args))
+    t_run = time.time() - t0
+    rep = sysid.curvature(cfg.names, fit, cfg=cfg)
+    for n, v in rep["fitted"].items():
+        v["true"] = float(getattr(hidden.pla, n))
+    out = {"command": command("benchmarks.sysid_plants", argv), "machine": machine(), "sysid": dataclasses.asdict(cfg),
+           "model_substeps": model.n_path + model.settle_substeps, "print_s": t_print, "trace_s": t_trace,
+           "compile_s": t_compile, "run_s": t_run, "rounds": int(fit.rounds), "prints": int(fit.rounds) * 2 * cfg.starts
+           * len(cfg.names), "cost": float(fit.cost), "start_cost": np.asarray(fit.start_cost).tolist(),
+           "start_u": np.asarray(fit.start_u).tolist(), "converged": bool(fit.converged), "report": rep}
+    for n, v in rep["fitted"].items():
+        print(f"[sysid] {n}: {v['value']:.4g} (true {v['true']:.4g}) +- {v['std']:.2g} (noise {v['std_noise']:.2g}, "
+              f"reach {v['reach']:.2g}, step {v['std_optimisation']:.2g}){' identified' if v['identified'] else ''}")
+    print(f"[sysid] cost {float(fit.cost):.4f} px^2, starts {np.round(np.asarray(fit.start_cost), 4).tolist()}; "
+          f"print {t_print:.0f} s, trace {t_trace:.0f} s, compile {t_compile:.0f} s, run {t_run:.0f} s "
+          f"({int(fit.rounds)} rounds)")
+    path = Path(a.out_dir) / f"sysid_rendered_{a.tag or jax.default_backend()}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    path.write_text(json.dumps(out, indent=1))
+    print(f"[sysid] wrote {path}")
+
+
 def main(argv=None):
     a = parse(SysIdBenchConfig(), argv, __doc__.splitlines()[0])
     enable_compilation_cache()
+    if a.case == "rendered":
+        return timed_rendered(a, argv)
     task = get_task(a.task)
     env = task.env(**({"n_steps": 6, "settle_s": 3.0} if a.quick else {}))
     nominal = env.make_params(task.plant())
-    cfg = sysid.SysIdConfig(screen=4 if a.quick else a.screen, starts=1 if a.quick else a.starts,
+    cfg = sysid.SysIdConfig(screen=4 if a.quick else a.screen, starts=2 if a.quick else a.starts,
                             iterations=5 if a.quick else a.iterations).check()
     model = model_print.make_model(env, plan.PlanConfig().path_max_m(env, nominal.points))
     vals = plant_set(a.split, a.plants)

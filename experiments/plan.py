@@ -36,9 +36,10 @@ from fp_jax.sim import plants
 from fp_jax.task import curves
 from fp_jax.task.tasks import TASKS, get_task
 
-QUICK = {"n_steps": 6, "settle_s": 3.0, "restarts": 1, "iterations": 8, "screen": 4, "starts": 1,
+QUICK = {"n_steps": 6, "settle_s": 3.0, "restarts": 1, "iterations": 8, "screen": 4, "starts": 2,
          "id_iterations": 4, "curvature_all": False}
-"""--quick: what fits a 2-core CPU in a few minutes (fewer moves, a 3 s settle, one restart)."""
+"""--quick: what fits a 2-core CPU in a few minutes (fewer moves, a 3 s settle, one planner restart;
+two identification starts, one per half of T_extrude's range, so that the report sees both)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -56,8 +57,8 @@ class PlanRunConfig:
     restarts: int | None = None  # planner restarts (default 4; --quick: 1)
     iterations: int | None = None  # planner iterations (default 30; --quick: 8)
     screen: int | None = None  # identification screen (default 12; --quick: 4)
-    starts: int | None = None  # identification starts (default 3; --quick: 1)
-    id_iterations: int | None = None  # identification iterations (default 8; --quick: 4)
+    starts: int | None = None  # identification starts (default 3; --quick: 2)
+    id_iterations: int | None = None  # identification fan rounds at most (default 8; --quick: 4)
     curvature_all: bool | None = None  # report the identifiability of every ranged parameter (--quick: off)
     quick: bool = False  # a run that fits a 2-core CPU in a few minutes
     seed: int = 0  # PRNG seed of the method

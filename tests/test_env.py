@@ -34,9 +34,6 @@ def rollout(small):
     return run
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect of the stretching strand: the feedforward episode's largest neighbour gap is "
-    "86 um against the 20 um this test allows (the connect rows hold less tightly than before)"))
 def test_shapes_and_feedforward_episode(small, rollout):
     e, params = small
     s, (obs, rew, done, clipped, corr, diverged) = rollout(params, jnp.zeros((3, 3)))

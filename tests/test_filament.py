@@ -86,11 +86,7 @@ def test_cooling_matches_newton_law(sim, lean_prints):
         assert rel.max() < 0.01, rel.max()
 
 
-@pytest.mark.parametrize("speed_ratio", [
-    pytest.param(0.5, marks=pytest.mark.xfail(strict=True, reason=(
-        "known defect of the stretching strand: at half speed (thick, slow strand) the neighbour gap "
-        "reaches 46 um = 3.1 % of a segment (limit 1 %), also at a dt well inside dt_max"))),
-    1.0, 2.0])
+@pytest.mark.parametrize("speed_ratio", [0.5, 1.0, 2.0])
 def test_mass_conservation_and_drawing(sim, speed_ratio):
     """Tests 3 and 6: extruded mass = rho A ve t (1%); every segment's volume is conserved as it
     stretches (rho pi r^2 L = m); its cross-section at emission is A ve / v; with a fixed h a thin

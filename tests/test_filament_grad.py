@@ -133,36 +133,27 @@ def test_gradients_finite_and_shaped(setup):
         assert float(getattr(g_pla, name)[1]) != 0.0, name
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect of the stretching strand with its gripped bead: the one-step reverse-mode derivative of the target is 9.37e-5 against 5.83e-5 by central differences (with the axial element off too)"))
 def test_one_step_matches_central_differences(setup):
     """Over one control step (24 substeps, one emission) reverse mode equals central differences
-    to 1% (measured: <= 0.1% on a 2-core CPU) for the target; the step's own speed only moves
-    the scalar through dt (cooling, extruded mass) and is compared on the long horizon."""
+    to 1% for the target; the step's own speed only moves the scalar through dt (cooling,
+    extruded mass) and is compared on the long horizon."""
     pred, fd = setup["pred"][0][0], setup["fd"][0][0]
+    print(f"one step, target 1: grad {pred: .4e}  central diff {fd: .4e}")
     assert abs(fd) > 1e-7  # resolved far above float32 round-off of the scalar (~2e-9)
     np.testing.assert_allclose(pred, fd, rtol=0.01)
     for k in (1, 2):  # later commands cannot act before they run
         assert setup["pred"][k][0] == 0.0 and setup["fd"][k][0] == 0.0
 
 
-@pytest.mark.xfail(strict=True, reason=(
-    "known defect of the stretching strand with its gripped bead: target 1's long-horizon derivative is 7.8x its central difference"))
 def test_long_horizon_matches_central_differences(setup):
     """Three steps + 0.2 s settle (152 substeps): commands and material parameters against the
-    median central differences (FD_SCALES). Measured disagreement (2-core CPU, float32, chain
-    solver with compressed rows): targets <= 0.3 %, first speed 4.6 %, h_conv 6 %, viscosity
-    0.0 %, t_extrude 2.6 %, E_rubber 0.4 % (with mjx.step the commands were off by up to 14 % and
-    h_conv 20 %): the soft contact/constraint solve (one Newton iteration, line search,
-    active-set switches) makes the long-horizon map less smooth than one step's. The last
-    command's speed is not compared: the map is not smooth in it here (central differences per
-    unit speed of 1.2e-4 m at a 2e-4 m/s step and 6.8e-4 m at 5e-4 m/s; the gradient, 3.5e-4,
-    lies between)."""
+    median central differences (FD_SCALES), to 15 %. Measured disagreement (2-core CPU,
+    float32, chain solver with compressed rows): targets <= 0.2 %, speeds 3-9 %, h_conv 0.7 %,
+    viscosity 1.9 %, t_extrude 0.5 %, E_rubber 0.3 %; the central differences in the speeds move
+    by 10 % with round-off-level changes of the forward map (kinks of the contact solve)."""
     names = ["target 1", "target 2", "target 3", "speed 1", "speed 3"] + list(MATERIAL[:4])
     for name, p, f in zip(names, setup["pred"], setup["fd"]):
         print(f"{name:18s} grad {p[1]: .4e}  central diff {f[1]: .4e}")
     for name, p, f in zip(names, setup["pred"], setup["fd"]):
-        if name == "speed 3":
-            continue
         assert abs(f[1]) > 3e-8, name  # well above float32 round-off
         np.testing.assert_allclose(p[1], f[1], rtol=0.15, err_msg=name)

@@ -128,7 +128,7 @@ def batch_objective(setup):
 @pytest.fixture(scope="module")
 def gradients(setup, batch_objective):
     """The planning loss's gradient at a plan away from u = 0 and central differences along
-    each move's x-offset and speed coordinate, at five step sizes (median kept)."""
+    each move's x-offset and speed coordinate, at three step sizes (median kept)."""
     env, params, cfg, model = setup
     objective = plan.make_objective(env, model, cfg)
     u0 = 0.2 * jax.random.normal(jax.random.PRNGKey(1), (env.n_steps, 3))
@@ -139,7 +139,7 @@ def gradients(setup, batch_objective):
             d = np.zeros((env.n_steps, 3), np.float32)
             d[t, c] = 1.0
             dirs.append(d)
-    scales = np.array([0.5, 1.0, 2.0, 4.0, 8.0]) * 1e-2
+    scales = np.array([1.0, 2.0, 4.0]) * 1e-2
     pts = [u0 + s * sgn * d for d in dirs for s in scales for sgn in (1.0, -1.0)]
     shapes = batch_objective(jnp.stack(pts))
     vals = np.asarray(shapes.loss).reshape(len(dirs), len(scales), 2)

@@ -1,10 +1,11 @@
 """System identification from camera states (`fp_jax.learn.sysid`).
 
-The residuals on known states (a shift, a fold, a diverged print), the projected
-Levenberg-Marquardt on a least-squares problem with a known answer, the curvature report on a
-known jacobian, the 2-D reading's residuals on a known strand, and the identification of a plant
-from an env print of a short line (N = 14, 4 moves): the camera states of a known plant, fitted
-from the task's nominal plant.
+The residuals on known states (a shift, a fold, a diverged print), the search
+(`fp_jax.learn.sysid_search`) on least-squares problems with known answers (inside and on the
+box, a curved valley, a flat direction the data cannot resolve), the curvature report on a known
+jacobian, the 2-D reading's residuals on a known strand, and the identification of a plant from
+an env print of a short line (N = 14, 4 moves): the camera states of a known plant, fitted from
+the task's nominal plant, and whether the report covers every start that fits within noise.
 """
 
 import math
@@ -17,7 +18,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from fp_jax import sim
-from fp_jax.learn import model_print, plan, sysid
+from fp_jax.learn import model_print, sysid, sysid_search
 from fp_jax.perception import camera as camera_lib
 from fp_jax.sim import plants
 from fp_jax.task import curves, rollout
@@ -105,61 +106,124 @@ def test_trace_residuals_of_a_shifted_strand_and_its_end():
     assert float(jnp.abs(empty).max()) == 0.0
 
 
-def test_levenberg_marquardt_finds_a_known_minimum_inside_and_on_the_box():
-    """r(u) = A (u - u*) (+ a mild nonlinearity): LM from the centre reaches u* inside the box;
-    with u* outside, it stays in the box and reaches the constrained least-squares optimum."""
-    a = jnp.array([[3.0, 1.0, 0.0], [0.0, 2.0, 0.5], [1.0, 0.0, 4.0], [0.5, 0.5, 0.5]])
+def _analytic(residual_fn, screen_u, iterations=12, tol=1e-10, sigma=0.5, starts=1):
+    """The search of `sysid.make_identify` on an analytic residual: the `Fit`, jitted."""
+    def run():
+        out = sysid_search.search(jax.vmap(residual_fn), screen_u, starts, iterations, CFG.fd_step, CFG.damping, tol,
+                                  sigma, CFG.probes)
+        return sysid.fit_of(out, screen_u)
 
+    return jax.device_get(jax.jit(run)())
+
+
+def _grid(p, n=8, i=0):
+    """(n, p) screen: a grid over coordinate i, the others at 0.5."""
+    return jnp.tile(jnp.full((1, p), 0.5), (n, 1)).at[:, i].set((jnp.arange(n) + 0.5) / n)
+
+
+A = jnp.array([[3.0, 1.0, 0.0], [0.0, 2.0, 0.5], [1.0, 0.0, 4.0], [0.5, 0.5, 0.5]])
+
+
+def test_search_finds_a_known_minimum_inside_and_on_the_box():
+    """r(u) = A (u - u*) (+ a mild nonlinearity): the search from the screen reaches u* inside the
+    box, its cost never rises and it says it converged; with u* outside, it stays in the box and
+    reaches the constrained least-squares optimum."""
     def make(target, wiggle):
         t = jnp.asarray(target)
+        return lambda x: A @ (x - t) + wiggle * jnp.sin(3 * (x - t)).sum()
 
-        def res_and_jac(u):
-            f = lambda x: a @ (x - t) + wiggle * jnp.sin(3 * (x - t)).sum()  # noqa: E731
-            return f(u), jax.jacfwd(f)(u)
-
-        return res_and_jac
-
-    u, cost, hist, _ = jax.jit(lambda: sysid._lm(make([0.2, 0.7, 0.4], 0.1), jnp.full(3, 0.5), 12, 1e-2))()
-    np.testing.assert_allclose(np.asarray(u), [0.2, 0.7, 0.4], atol=1e-4)
-    assert float(cost) < 1e-8 and np.all(np.diff(np.asarray(hist)) <= 0)
+    fit = _analytic(make([0.2, 0.7, 0.4], 0.1), _grid(3, 6))
+    np.testing.assert_allclose(np.asarray(fit.u), [0.2, 0.7, 0.4], atol=1e-4)
+    assert float(fit.cost) < 1e-8 and bool(fit.converged)
+    assert np.all(np.diff(np.asarray(fit.history)) <= 0)
+    assert float(fit.cost) <= float(np.min(fit.screen_cost))
     outside = np.array([1.3, 0.5, -0.2])
-    u, cost, _, _ = jax.jit(lambda: sysid._lm(make(outside, 0.0), jnp.full(3, 0.5), 30, 1e-2))()
-    assert 0.0 <= float(jnp.min(u)) and float(jnp.max(u)) <= 1.0
-    best = lsq_linear(np.asarray(a, np.float64), np.asarray(a, np.float64) @ outside, bounds=(0.0, 1.0))
-    np.testing.assert_allclose(float(cost), best.cost, rtol=1e-3)
-    np.testing.assert_allclose(np.asarray(u), best.x, atol=2e-3)
+    fit = _analytic(make(outside, 0.0), _grid(3, 6), iterations=30)
+    assert 0.0 <= float(jnp.min(fit.u)) and float(jnp.max(fit.u)) <= 1.0
+    best = lsq_linear(np.asarray(A, np.float64), np.asarray(A, np.float64) @ outside, bounds=(0.0, 1.0))
+    np.testing.assert_allclose(float(fit.cost), best.cost, rtol=1e-3)
+    np.testing.assert_allclose(np.asarray(fit.u), best.x, atol=2e-3)
+
+
+def test_search_follows_a_curved_valley_to_its_floor():
+    """A banana valley (Rosenbrock in the box: r = (10 (u1 - u0^2), u0 - 0.8), floor at
+    u = (0.8, 0.64)) from a screen far along it: the search reaches the floor."""
+    def f(x):
+        return jnp.stack([10.0 * (x[1] - x[0] ** 2), x[0] - 0.8])
+
+    fit = _analytic(f, _grid(2, 4, i=1).at[:, 0].set(0.1), iterations=30)
+    np.testing.assert_allclose(np.asarray(fit.u), [0.8, 0.64], atol=2e-3)
+    assert float(fit.cost) < 1e-5
+
+
+def test_report_does_not_call_parameters_the_data_cannot_tell_apart_identified():
+    """r depends on u0 and u1 only through u0 + u1 (a flat direction: any split fits equally
+    well), and on u2 alone: the search reaches the floor, the report calls u2 identified with
+    its 1-sigma sigma / |column| and neither u0 nor u1 identified (their 1-sigma at least the
+    prior's width along the flat direction)."""
+    names = ("h_conv", "viscosity_extrude", "t_extrude")
+
+    def f(x):
+        return jnp.concatenate([40.0 * (x[0] + x[1] - 0.9) * jnp.ones(10), 60.0 * (x[2] - 0.3) * jnp.ones(10)])
+
+    fit = _analytic(f, _grid(3, 6))
+    assert float(fit.cost) < 1e-6
+    np.testing.assert_allclose(float(fit.u[0] + fit.u[1]), 0.9, atol=1e-3)
+    rep = sysid.curvature(names, fit, cfg=CFG)
+    fitted = rep["fitted"]
+    assert not fitted["h_conv"]["identified"] and not fitted["viscosity_extrude"]["identified"]
+    assert fitted["t_extrude"]["identified"]
+    std_u = 1.0 / math.sqrt((60.0 * math.sqrt(10) / CFG.sigma_px) ** 2 + 12.0)  # with the range prior
+    np.testing.assert_allclose(fitted["t_extrude"]["std_noise"], 20.0 * std_u, rtol=1e-3)
+    # along the flat direction (1, -1) / sqrt 2 the prior is all there is: std_u0 >= prior / sqrt 2
+    assert fitted["h_conv"]["rel_std"] >= sysid.PRIOR_STD_U / math.sqrt(2) * math.log(350 / 40) * 0.99
 
 
 def test_curvature_says_which_parameter_the_data_pins_down():
-    """Orthogonal jacobian columns: 1-sigma = sigma / |column|; a column 1000x weaker is not
-    identified, the strong ones are."""
+    """Orthogonal jacobian columns at a converged fit: 1-sigma = 1 / sqrt(|column|^2 / sigma^2 + 12)
+    (the range prior); a column 1000x weaker is not identified, the strong ones are. A fit whose
+    remaining Gauss-Newton step in h_conv exceeds its 1-sigma is not converged in h_conv, and
+    h_conv is then not identified."""
     names = ("h_conv", "viscosity_extrude", "t_extrude")
     jac = np.zeros((30, 3), np.float32)
     jac[0:10, 0], jac[10:20, 1], jac[20:30, 2] = 300.0, 200.0, 0.3
-    fit = sysid.Fit(u=jnp.array([0.5, 0.5, 0.5]), cost=jnp.float32(1.0), rms_px=jnp.float32(0.25),
-                    start_u=jnp.zeros((1, 3)), start_cost=jnp.zeros(1), history=jnp.zeros((1, 1)),
-                    screen_u=jnp.zeros((1, 3)), screen_cost=jnp.zeros(1), jac=jnp.asarray(jac))
-    rep = sysid.curvature(names, fit, cfg=CFG)
+
+    def fit_with(grad):
+        return sysid.Fit(u=jnp.array([0.5, 0.5, 0.5]), cost=jnp.float32(1.0), rms_px=jnp.float32(0.25),
+                         start_u=jnp.full((1, 3), 0.5), start_cost=jnp.ones(1), history=jnp.zeros((1, 1)),
+                         screen_u=jnp.zeros((1, 3)), screen_cost=jnp.zeros(1), jac=jnp.asarray(jac),
+                         grad=jnp.asarray(grad, jnp.float32), predicted=jnp.float32(0.0),
+                         converged=jnp.bool_(True), rounds=jnp.int32(1), evals_u=jnp.full((1, 3), 0.5),
+                         evals_cost=jnp.ones(1))
+
+    rep = sysid.curvature(names, fit_with([0.0, 0.0, 0.0]), cfg=CFG)
     sigma = CFG.sigma_px  # the rms is below the floor
     assert rep["sigma_px"] == sigma
-    std_u_h = sigma / (300.0 * math.sqrt(10))
-    np.testing.assert_allclose(rep["fitted"]["h_conv"]["rel_std"], std_u_h * math.log(350 / 40), rtol=1e-5)
+    std_u = lambda col: 1.0 / math.sqrt(10 * col**2 / sigma**2 + 12.0)  # noqa: E731
+    np.testing.assert_allclose(rep["fitted"]["h_conv"]["rel_std"], std_u(300.0) * math.log(350 / 40), rtol=1e-5)
     assert rep["fitted"]["h_conv"]["identified"] and rep["fitted"]["viscosity_extrude"]["identified"]
     assert not rep["fitted"]["t_extrude"]["identified"]
-    np.testing.assert_allclose(rep["fitted"]["t_extrude"]["std"], 20.0 * sigma / (0.3 * math.sqrt(10)), rtol=1e-5)
+    np.testing.assert_allclose(rep["fitted"]["t_extrude"]["std"], 20.0 * std_u(0.3), rtol=1e-5)
+    # the gradient in h_conv: the Gauss-Newton step g / (10 x 300^2) is 3 of its 1-sigma
+    g_h = 3.0 * std_u(300.0) * 10 * 300.0**2
+    rep = sysid.curvature(names, fit_with([g_h, 0.0, 0.0]), cfg=CFG)
+    assert not rep["fitted"]["h_conv"]["converged"] and not rep["fitted"]["h_conv"]["identified"]
+    assert rep["fitted"]["viscosity_extrude"]["identified"]
 
 
 @pytest.fixture(scope="module")
 def rendered():
     """An env print of a known plant (the camera states) and the identification from the
-    nominal plant."""
+    nominal plant (two starts, one per half of the melt temperature's range; the model print
+    covers the print's path)."""
     env = PrintEnv(curve=curves.straight_line((0.006, 0.016)), n_steps=4, ve=0.01, settle_s=1.0)
     nominal = env.make_params(sim.PLA(extrusion_speed=0.01, h_conv=150.0))
     truth = {"h_conv": 95.0, "viscosity_extrude": 4500.0, "t_extrude": 206.0}
     hidden = nominal.replace(pla=nominal.pla.replace(**truth))
     rec = jax.jit(lambda p: rollout.print_record(env, p, env.feedforward))(hidden)
-    cfg = sysid.SysIdConfig(screen=4, starts=1, iterations=8)
-    model = model_print.make_model(env, plan.PlanConfig().path_max_m(env, nominal.points), chunk=32)
+    cfg = sysid.SysIdConfig(screen=4, starts=2, iterations=8)
+    length = float(model_print.path_length(nominal.points[0], rec.actions))
+    model = model_print.make_model(env, 1.02 * length, chunk=32)
     traces = (jnp.asarray(rec.trace_px)[None], jnp.asarray(rec.trace_valid)[None])
     fit = jax.jit(sysid.make_identify(model, cfg))(nominal, nominal.pla, jnp.asarray(rec.actions)[None],
                                                   jnp.asarray(rec.states)[None], jax.random.PRNGKey(0), traces)
@@ -167,8 +231,10 @@ def rendered():
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "known defect: Levenberg-Marquardt stops short in the flat (viscosity, T_extrude) valley and "
-    "modulus_rubber is reported identified at -10.05 % (5 sigma) from the truth"))
+    "known limit of the data: the settled shape leaves basins along (h_conv, viscosity, T_extrude) "
+    "whose costs differ by less than 1 sigma (0.125 px^2): the two starts end at T 217.7 (0.7745 px^2) "
+    "and at 0.7896 px^2, a start next to the truth stays at T 206.4 (0.759); within noise h_conv spans "
+    "95-111 and T 206-218, and the report calls none of the four identified"))
 def test_identification_recovers_a_rendered_plant(rendered):
     """From the camera states and the settled 2-D reading of one print, fitting four parameters
     from the nominal plant: h_conv within 10 % and the melt temperature within 2 deg C, the fit
@@ -187,3 +253,22 @@ def test_identification_recovers_a_rendered_plant(rendered):
         true = truth.get(n, float(getattr(nominal.pla, n)))  # not varied: the nominal value
         if v["identified"]:
             assert abs(v["value"] - true) <= max(3 * v["std"], 0.10 * true), (n, v, true)
+
+
+def test_report_covers_every_start_that_fits_within_noise(rendered):
+    """The rendered print's starts: every start that ends within noise of the best cost (0.5 chi^2
+    <= 0.5) is a plausible plant, so every fitted parameter's reported 1-sigma covers its distance
+    to the fit (of the log, for log ranges), and no parameter is called identified when two such starts disagree on it by
+    more than the resolution (which follows)."""
+    _, _, _, _, cfg, fit = rendered
+    rep = sysid.curvature(cfg.names, fit, cfg=cfg)
+    sigma = rep["sigma_px"]
+    near = (np.asarray(fit.start_cost) - float(fit.cost)) / sigma**2 <= 0.5
+    for s in np.flatnonzero(near):
+        pla = sysid.with_unit(cfg.names, sim.PLA(), jnp.asarray(fit.start_u[s]))
+        for n, v in rep["fitted"].items():
+            other = float(getattr(pla, n))
+            if plants.RANGES[n].log:  # the 1-sigma of a log range is relative (of the log)
+                assert v["rel_std"] >= abs(math.log(other / v["value"])) * (1 - 1e-4), (n, v, other)
+            else:
+                assert v["std"] >= abs(other - v["value"]) * (1 - 1e-4), (n, v, other)

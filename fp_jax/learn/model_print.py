@@ -161,11 +161,10 @@ def simulate(model: Model, params, pla: sim.PLA, actions, frames: bool = False, 
     observe = None
     if frames:
         observe = lambda st: (sim.centre_line(fil, st), st.radius, st.active)  # noqa: E731
+    if settle:  # one scan over moves and settle: one compiled substep body
+        sched = sim.concat(sched, sim.settle_schedule(fil, actions[-1, :2], model.settle_s, model.settle_substeps,
+                                                      release_s=getattr(params, "release_s", model.release_s)))
     state, trace = _run_chunks(model, fil, pla, state, sched, observe)
-    if settle:
-        sched = sim.settle_schedule(fil, actions[-1, :2], model.settle_s, model.settle_substeps,
-                                    release_s=getattr(params, "release_s", model.release_s))
-        state, _ = _run_chunks(model, fil, pla, state, sched)
     if not frames:
         return state, None
     nodes, radius, mask = jax.tree_util.tree_map(lambda x: x[ends[:-1]], trace)

@@ -120,12 +120,15 @@ def run_plan(case: Case, printer: Printer, n_prints: int, key, cfg: PlanMethodCo
             u = jnp.asarray(search.u)
             steps.append({
                 "before_print": k + 1, "prints_used": len(usable), "fit_unit": np.asarray(fit.u).tolist(),
-                "fit_cost": float(fit.cost), "fit_rms_px": float(fit.rms_px), "identified": report,
+                "fit_cost": float(fit.cost), "fit_rms_px": float(fit.rms_px), "fit_converged": bool(fit.converged),
+                "fit_rounds": int(fit.rounds), "fit_start_cost": np.asarray(fit.start_cost).tolist(),
+                "identified": report,
                 "plan_loss": float(search.shape.loss), "plan_dev_mean_m": float(search.shape.dev_mean_m),
                 "plan_dev_max_m": float(search.shape.dev_max_m), "plan_losses": np.asarray(search.losses).tolist(),
                 "identify_s": t_id, "plan_s": t_plan,
             })
-            vals = ", ".join(f"{n} {v['value']:.4g} +- {v['std']:.2g}" for n, v in report["fitted"].items())
+            vals = ", ".join(f"{n} {v['value']:.4g} +- {v['std']:.2g}{'' if v['identified'] else ' (not pinned down)'}"
+                             for n, v in report["fitted"].items())
             log(f"identified from {len(usable)} print(s) ({t_id:.0f} s): {vals}; residual {float(fit.rms_px):.2f} px")
             log(f"planned ({t_plan:.0f} s): model loss {float(search.shape.loss):.3g}, settled deviation "
                 f"{1e3 * float(search.shape.dev_mean_m):.2f} / {1e3 * float(search.shape.dev_max_m):.2f} mm (model)")

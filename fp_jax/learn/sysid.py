@@ -21,21 +21,30 @@ are residuals too, through the same Cauchy map (`trace_residuals`). Parameters l
 normalised coordinates u in [0, 1] (log scale where the range is), so the bounds are the sourced
 ranges.
 
-Search: a screen of `screen` plants (forward prints vmapped), then projected Levenberg-Marquardt
-from the best `starts` of them, vmapped. The screen is a regular grid over h_conv (`grid_name`)
-with the other parameters nominal: sag grows roughly as (v / h)^4, so the cost's basin is narrow
-in h_conv (about +-15 % on the leaning line) and flat beyond it, where a local search from a random
-start stalls; a grid of 12 over its log range puts a start within 9 % of any value. Jacobians
-are central differences in u (2P + 1 prints, vmapped): the strand's chain solver has a
-reverse-mode derivative only (no jvp), and a reverse-mode jacobian would take one pass per
-residual row; the fitted parameters are few and the residuals smooth in them.
+Search (`fp_jax.learn.sysid_search`): a screen, then a fan Levenberg-Marquardt from `starts`
+screened plants, with trial points along the weakest Fisher direction and probes at +-1 and +-3
+sigma along every one where it would stop; every model print runs in one vmapped batch of
+starts x 2P points inside one loop, so the model compiles once. The screen is a regular grid over
+h_conv (`grid_name`) with the other parameters nominal: sag grows roughly as (v / h)^4, so the
+cost's basin is narrow in h_conv (about +-15 % on the leaning line) and flat beyond it, where a
+local search from a random start stalls. With several starts, start j begins from the best grid
+point with the melt temperature (`strata_name`) in the j-th slice of its range: the settled
+shape leaves a flat valley along (viscosity, T_extrude) with separate basins (on the leaning
+line of `tests/test_sysid.py`, 11 C apart at costs within 0.02 px^2), and one start finds one.
+Jacobians are central differences in u: the strand's chain solver has a reverse-mode derivative
+only (no jvp), and a reverse-mode jacobian would take one pass per residual row; the fitted
+parameters are few.
 
 What the data pins down (`curvature`): the Gauss-Newton Fisher information J^T J / sigma^2 at the
-fit, in normalised coordinates, for the fitted parameters (their 1-sigma, conditional on the
-others) and, with the jacobian over all ranged parameters, the marginal 1-sigma of each under a
-uniform prior on its range and the eigen-directions. sigma is the fit's RMS residual, floored at
-`sigma_px` (the camera path's per-row scatter). A parameter counts as identified when its 1-sigma
-is at most `resolution` of its value (log ranges) or of its range width (linear ranges).
+fit, in normalised coordinates, with a Gaussian prior of the range's uniform width (a direction
+the data leaves flat keeps the prior's width): the marginal 1-sigma of the fitted parameters and,
+with the jacobian over all ranged parameters, of each of them, and the eigen-directions. sigma is
+the fit's RMS residual, floored at `sigma_px` (the camera path's per-row scatter). The reported
+1-sigma also holds the optimisation error: the remaining Gauss-Newton step, and how far the
+evaluated points within noise of the best cost reach (a valley flatter than its curvature at the
+fit). A parameter counts as identified when the fit has converged in it (remaining step within
+its noise-limited 1-sigma) and its 1-sigma is at most `resolution` of its value (log ranges) or of
+its range width (linear ranges).
 """
 
 from __future__ import annotations
@@ -48,7 +57,7 @@ import jax.numpy as jnp
 import numpy as np
 from flax import struct
 
-from fp_jax.learn import model_print
+from fp_jax.learn import model_print, sysid_search
 from fp_jax.perception import camera as camera_lib
 from fp_jax.perception import raster
 from fp_jax.sim import plants
@@ -70,9 +79,11 @@ class SysIdConfig:
     """Settings of the identification (pixels where a unit is given)."""
 
     names: tuple = FIT_NAMES
-    screen: int = 12  # forward prints of the screen (the nominal plant + random plants)
-    starts: int = 3  # Levenberg-Marquardt starts (the best of the screen)
-    iterations: int = 8  # Levenberg-Marquardt iterations per start
+    screen: int = 12  # forward prints of the screen at least (rounded up to whole batches)
+    starts: int = 3  # Levenberg-Marquardt starts (one per slice of strata_name, from its best screened plant)
+    iterations: int = 8  # at most this many fan rounds per start (each move adds a jacobian round)
+    converge: float = 0.5  # converged: predicted decrease <= converge x 0.5 sigma_px^2 (half of 1 sigma's)
+    probes: int = 2  # probe rounds at a stopping point (+-1, +-3 sigma along each Fisher eigenvector)
     huber_px: float = 2.0  # scale of the robust column residual
     presence_weight: float = 1.0  # residual of a row seen by only one of camera and model
     sigma_px: float = 0.5  # floor of the residual scale in the curvature
@@ -83,6 +94,7 @@ class SysIdConfig:
     settled_scale_px: float = 3.0  # scale of the settled frame's saturating (Cauchy) loss
     trace_weight: float = 1.0  # weight of the settled 2-D reading, where the prints have one (0: unused)
     grid_name: str = "h_conv"  # the screen is a grid over this fitted parameter (others nominal); else random
+    strata_name: str = "t_extrude"  # with several starts: one per slice of this parameter's range
 
     def check(self) -> "SysIdConfig":
         """ValueError naming the setting; returns self."""
@@ -92,9 +104,9 @@ class SysIdConfig:
             if n not in REPORT_NAMES:
                 raise ValueError(f"cannot fit {n!r}: the fitted names are plant PLA fields with a range in "
                                  f"fp_jax.sim.plants.RANGES: {list(REPORT_NAMES)}")
-        if self.screen < 1 or not 1 <= self.starts <= self.screen or self.iterations < 0:
-            raise ValueError("SysIdConfig needs screen >= 1, 1 <= starts <= screen and iterations >= 0")
-        for name in ("huber_px", "sigma_px", "damping", "resolution", "fd_step", "settled_scale_px"):
+        if self.screen < 1 or not 1 <= self.starts <= self.screen or self.iterations < 0 or self.probes < 0:
+            raise ValueError("SysIdConfig needs screen >= 1, 1 <= starts <= screen, iterations >= 0 and probes >= 0")
+        for name in ("huber_px", "sigma_px", "damping", "resolution", "fd_step", "settled_scale_px", "converge"):
             if not getattr(self, name) > 0:
                 raise ValueError(f"SysIdConfig.{name} must be > 0, got {getattr(self, name)}")
         if self.presence_weight < 0 or self.settled_weight < 0 or self.trace_weight < 0:
@@ -214,6 +226,15 @@ def make_residuals(model: model_print.Model, cfg: SysIdConfig, names=None):
     return residuals
 
 
+def residual_count(model: model_print.Model, cfg: SysIdConfig, states, traces=None) -> int:
+    """Residuals per plant of `make_residuals` for K prints of states (K, n, H) (static)."""
+    k, _, h = states.shape
+    settle = cfg.settled_weight > 0
+    frames = model.n_steps if settle else model.n_steps - 1
+    per = 2 * frames * h + (traces[0].shape[1] + 1 if traces is not None and settle and cfg.trace_weight else 0)
+    return k * per
+
+
 @struct.dataclass
 class Fit:
     """Outcome of `identify` (normalised coordinates u of `names`, see the module docstring)."""
@@ -221,89 +242,78 @@ class Fit:
     u: jax.Array  # (P,) best fit
     cost: jax.Array  # () 0.5 sum of squared residuals at the fit (px^2)
     rms_px: jax.Array  # () RMS residual over rows with filament in camera or model
-    start_u: jax.Array  # (S, P) where each Levenberg-Marquardt start ended
+    start_u: jax.Array  # (S, P) where each start ended
     start_cost: jax.Array  # (S,)
-    history: jax.Array  # (S, iterations + 1) cost per start and iteration
-    screen_u: jax.Array  # (screen, P) the screened plants
-    screen_cost: jax.Array  # (screen,)
+    history: jax.Array  # (S, 2 iterations + probes + 2) cost per start: at the start, after each round
+    screen_u: jax.Array  # (M, P) the screened plants
+    screen_cost: jax.Array  # (M,)
     jac: jax.Array  # (R, P) jacobian of the residuals at the fit
+    grad: jax.Array  # (P,) J^T r at the fit (px^2 per unit u)
+    predicted: jax.Array  # () Gauss-Newton decrease of the cost still predicted at the fit (px^2)
+    converged: jax.Array  # () bool: predicted <= the tolerance (`SysIdConfig.converge`)
+    rounds: jax.Array  # () model batches evaluated (screen, jacobians, fans, probes)
+    evals_u: jax.Array  # (E, P) every point the search evaluated (not run: cost inf)
+    evals_cost: jax.Array  # (E,)
 
 
-def _lm(res_and_jac, u0, iterations: int, damping: float):
-    """Projected Levenberg-Marquardt on [0, 1]^P from u0: (u, cost, history (iterations + 1,),
-    jacobian at u). One residual + jacobian evaluation per iteration (at the trial point)."""
-    r0, j0 = res_and_jac(u0)
-    c0 = 0.5 * jnp.sum(r0 * r0)
-
-    def body(carry, _):
-        u, r, jac, cost, lam = carry
-        jtj = jac.T @ jac
-        g = jac.T @ r
-        # projected Newton: coordinates on a bound whose gradient points out of the box stay there
-        held = ((u <= 0.0) & (g > 0)) | ((u >= 1.0) & (g < 0))
-        free = (~held).astype(u.dtype)
-        eye = jnp.eye(u.shape[0], dtype=u.dtype)
-        a = (jtj + lam * jnp.diag(jnp.diag(jtj)) + 1e-9 * eye) * jnp.outer(free, free) + jnp.diag(1.0 - free)
-        step = -jnp.linalg.solve(a, g * free)
-        u_try = jnp.clip(u + jnp.clip(step, -0.3, 0.3), 0.0, 1.0)
-        r_try, j_try = res_and_jac(u_try)
-        c_try = 0.5 * jnp.sum(r_try * r_try)
-        better = jnp.isfinite(c_try) & (c_try < cost)
-        pick = lambda new, old: jnp.where(better, new, old)  # noqa: E731
-        carry = (pick(u_try, u), pick(r_try, r), pick(j_try, jac), pick(c_try, cost),
-                 jnp.where(better, lam / 3.0, lam * 4.0))
-        return carry, carry[3]
-
-    (u, _, jac, cost, _), hist = jax.lax.scan(body, (u0, r0, j0, c0, jnp.float32(damping)), None, length=iterations)
-    return u, cost, jnp.concatenate([c0[None], hist]), jac
+def screen_points(cfg: SysIdConfig, nominal_u, key) -> tuple[jax.Array, jax.Array]:
+    """((M, P) screened plants, (M,) stratum of each). With `grid_name` fitted: per stratum j <
+    starts, a grid over `grid_name` with `strata_name` at the centre of the j-th of `starts` equal
+    slices of its range (one start: nominal) and the others nominal; else the nominal plant and
+    random ones (no strata). M is `screen` rounded up to whole batches of starts x 2P
+    (`fp_jax.learn.sysid_search`: a batch's spare slots screen more plants at no cost)."""
+    p = len(cfg.names)
+    e = cfg.starts * 2 * p
+    m = e * (-(-cfg.screen // e))
+    if cfg.grid_name not in cfg.names:
+        rand = jax.random.uniform(key, (m - 1, p))
+        return jnp.concatenate([nominal_u[None], rand], 0), None
+    n = m // cfg.starts
+    stratum = jnp.repeat(jnp.arange(cfg.starts), n)
+    u = jnp.tile(nominal_u[None], (m, 1)).at[:, cfg.names.index(cfg.grid_name)].set(
+        jnp.tile((jnp.arange(n, dtype=jnp.float32) + 0.5) / n, cfg.starts))
+    if cfg.starts > 1 and cfg.strata_name in cfg.names:
+        u = u.at[:, cfg.names.index(cfg.strata_name)].set((stratum.astype(jnp.float32) + 0.5) / cfg.starts)
+    return u, stratum
 
 
-def _fd_jacobian(f, u, h):
-    """(f(u), jacobian (R, P)) by central differences of step h, the 2P + 1 evaluations vmapped.
-    The strand's chain solver has a reverse-mode derivative only (no jvp), and reverse mode
-    would take one pass per residual; the fitted parameters are few and f is smooth in them."""
-    p = u.shape[0]
-    du = h * jnp.eye(p, dtype=u.dtype)
-    r = jax.vmap(f)(jnp.concatenate([u[None], u[None] + du, u[None] - du], 0))
-    return r[0], ((r[1:p + 1] - r[p + 1:]) / (2.0 * h)).T
+def fit_of(out: sysid_search.Search, screen_u) -> Fit:
+    """The `Fit` of a search: its best start, with every start's end and every evaluated point."""
+    k = jnp.argmin(out.cost)
+    r = out.r[k]
+    rows = jnp.sum(jnp.abs(r) > 0)
+    return Fit(u=out.u[k], cost=out.cost[k], rms_px=jnp.sqrt(2.0 * out.cost[k] / jnp.maximum(rows, 1)),
+               start_u=out.u, start_cost=out.cost, history=out.history, screen_u=screen_u,
+               screen_cost=out.screen_cost, jac=out.jac[k], grad=out.jac[k].T @ r, predicted=out.predicted[k],
+               converged=out.converged[k], rounds=out.rounds, evals_u=out.evals_u, evals_cost=out.evals_cost)
 
 
 def make_identify(model: model_print.Model, cfg: SysIdConfig):
     """`identify(params, pla0, actions (K, n, 3), states (K, n, H), key, traces=None) -> Fit`
-    (traces: as `make_residuals`), jittable: the screen,
-    then Levenberg-Marquardt from its best `cfg.starts` plants, vmapped. pla0 gives every
-    parameter that is not fitted (e.g. the task's nominal plant)."""
+    (traces: as `make_residuals`), jittable: the screen, then the fan Levenberg-Marquardt from
+    its best `cfg.starts` plants (`fp_jax.learn.sysid_search`: every model print of the search is
+    one vmapped batch inside one loop, so the model compiles once). pla0 gives every parameter
+    that is not fitted (e.g. the task's nominal plant)."""
     cfg = cfg.check()
     residuals = make_residuals(model, cfg)
-    names = cfg.names
+    tol = cfg.converge * 0.5 * cfg.sigma_px**2
 
     def identify(params, pla0, actions, states, key, traces=None):
-        def res_and_jac(u):
-            return _fd_jacobian(lambda x: residuals(params, x, pla0, actions, states, traces), u, cfg.fd_step)
-
-        def cost(u):
-            r = residuals(params, u, pla0, actions, states, traces)
-            return 0.5 * jnp.sum(r * r)
-
-        nominal = jnp.clip(to_unit(names, pla0), 0.0, 1.0)
-        if cfg.grid_name in names:  # a grid over the sag's main parameter, the others nominal
-            i = names.index(cfg.grid_name)
-            grid = (jnp.arange(cfg.screen, dtype=jnp.float32) + 0.5) / cfg.screen
-            screen_u = jnp.tile(nominal[None], (cfg.screen, 1)).at[:, i].set(grid)
-        else:
-            rand = jax.random.uniform(key, (cfg.screen - 1, len(names)))
-            screen_u = jnp.concatenate([nominal[None], rand], 0)
-        screen_cost = jax.vmap(cost)(screen_u)
-        screen_cost = jnp.where(jnp.isfinite(screen_cost), screen_cost, jnp.inf)
-        best = jnp.argsort(screen_cost)[: cfg.starts]
-        u_s, c_s, hist, jac_s = jax.vmap(lambda u0: _lm(res_and_jac, u0, cfg.iterations, cfg.damping))(screen_u[best])
-        k = jnp.argmin(c_s)
-        r = residuals(params, u_s[k], pla0, actions, states, traces)
-        rows = jnp.sum(jnp.abs(r) > 0)
-        return Fit(u=u_s[k], cost=c_s[k], rms_px=jnp.sqrt(2.0 * c_s[k] / jnp.maximum(rows, 1)), start_u=u_s,
-                   start_cost=c_s, history=hist, screen_u=screen_u, screen_cost=screen_cost, jac=jac_s[k])
+        evaluate = jax.vmap(lambda u: residuals(params, u, pla0, actions, states, traces))
+        screen_u, stratum = screen_points(cfg, jnp.clip(to_unit(cfg.names, pla0), 0.0, 1.0), key)
+        out = sysid_search.search(evaluate, screen_u, cfg.starts, cfg.iterations, cfg.fd_step, cfg.damping, tol,
+                                  cfg.sigma_px, cfg.probes, stratum, residual_count(model, cfg, states, traces))
+        return fit_of(out, screen_u)
 
     return identify
+
+
+def _fd_jacobian(f, u, h):
+    """(f(u), jacobian (R, P)) by central differences of step h, the 2P + 1 evaluations vmapped."""
+    p = u.shape[0]
+    du = h * jnp.eye(p, dtype=u.dtype)
+    r = jax.vmap(f)(jnp.concatenate([u[None], u[None] + du, u[None] - du], 0))
+    return r[0], ((r[1:p + 1] - r[p + 1:]) / (2.0 * h)).T
 
 
 def make_jacobian(model: model_print.Model, cfg: SysIdConfig, names=REPORT_NAMES):
@@ -318,50 +328,89 @@ def make_jacobian(model: model_print.Model, cfg: SysIdConfig, names=REPORT_NAMES
     return jacobian
 
 
-def _sigma_unit(jtj, prior_std=None):
-    """1-sigma in normalised coordinates from J^T J / sigma^2 (plus a Gaussian prior)."""
-    p = jtj.shape[0]
-    a = jtj + (0.0 if prior_std is None else np.eye(p) / prior_std**2)
-    cov = np.linalg.pinv(a, rcond=1e-12, hermitian=True)
-    return np.sqrt(np.maximum(np.diag(cov), 0.0))
+PRIOR_STD_U = 1.0 / math.sqrt(12.0)
+"""Prior 1-sigma of a parameter in normalised coordinates: uniform over its range."""
 
 
-def _describe(names, u, std_u, resolution):
-    """Per parameter: value, 1-sigma (in the parameter's unit), relative 1-sigma and identified."""
+def _sigma_unit(jtj, prior_std=PRIOR_STD_U):
+    """1-sigma in normalised coordinates from J^T J / sigma^2 and a Gaussian prior of `prior_std`
+    (a direction the data leaves flat keeps its prior width, never a pseudo-inverse's 0)."""
+    cov = np.linalg.inv(jtj + np.eye(jtj.shape[0]) / prior_std**2)
+    return np.sqrt(np.maximum(np.diag(cov), 0.0)), cov
+
+
+def _to_unit_std(rg, value, std_u):
+    """(std in the parameter's unit, relative std, within `resolution` test value) of std_u."""
+    if rg.log:
+        rel = float(std_u * math.log(rg.high / rg.low))
+        return rel * value, rel, rel
+    std = float(std_u * (rg.high - rg.low))
+    return std, (std / abs(value) if value else float("inf")), std / (rg.high - rg.low)
+
+
+def _describe(names, u, std_u, resolution, opt_u=None, stat_u=None, reach_u=None):
+    """Per parameter: value, 1-sigma (in the parameter's unit), relative 1-sigma and identified; with
+    the remaining step opt_u, the noise-limited stat_u and the plausible reach_u (normalised),
+    those too, and identified also needs the step within the noise (the fit converged in it)."""
     out = {}
     for i, n in enumerate(names):
         rg = plants.RANGES[n]
         value = float(rg.from_unit(jnp.float32(u[i])))
-        if rg.log:
-            rel = float(std_u[i] * math.log(rg.high / rg.low))
-            std = rel * value
-            ok = rel <= resolution
-        else:
-            std = float(std_u[i] * (rg.high - rg.low))
-            rel = std / abs(value) if value else float("inf")
-            ok = std <= resolution * (rg.high - rg.low)
-        out[n] = {"value": value, "std": std, "rel_std": rel, "unit": rg.unit, "identified": bool(ok)}
+        std, rel, test = _to_unit_std(rg, value, std_u[i])
+        d = {"value": value, "std": std, "rel_std": rel, "unit": rg.unit, "identified": bool(test <= resolution)}
+        if opt_u is not None:
+            d["std_noise"] = _to_unit_std(rg, value, stat_u[i])[0]
+            d["std_optimisation"] = _to_unit_std(rg, value, opt_u[i])[0]
+            d["reach"] = _to_unit_std(rg, value, reach_u[i])[0]
+            d["converged"] = bool(opt_u[i] <= stat_u[i])
+            d["identified"] = d["identified"] and d["converged"]
+        out[n] = d
     return out
+
+
+def optimisation_error(fit: Fit, sigma: float, cov) -> tuple[np.ndarray, np.ndarray]:
+    """((P,) step, (P,) reach), normalised: how far the fit may still be from the cost's floor
+    (the remaining Gauss-Newton step with the range prior; coordinates held on a bound by the
+    gradient do not move), and how far the evaluated points within noise of the best cost
+    (0.5 chi^2 <= 0.5: other starts, fan and probe points) reach from the fit, a measured lower
+    bound of the uncertainty where the valley is flatter than its curvature at the fit."""
+    u, g = np.asarray(fit.u, np.float64), np.asarray(fit.grad, np.float64) / sigma**2
+    free = ~(((u <= 0.0) & (g > 0)) | ((u >= 1.0) & (g < 0)))
+    step = np.zeros_like(u)
+    if free.any():
+        info = np.linalg.inv(cov)[np.ix_(free, free)]
+        step[free] = -np.linalg.solve(info, g[free])
+    eu, ec = np.asarray(fit.evals_u, np.float64), np.asarray(fit.evals_cost, np.float64)
+    near = np.isfinite(ec) & ((ec - float(fit.cost)) / sigma**2 <= 0.5)
+    reach = np.max(np.abs(eu[near] - u[None]), axis=0) if near.any() else np.zeros_like(u)
+    return np.abs(step), reach
 
 
 def curvature(fit_names, fit: Fit, jac_all=None, all_names=REPORT_NAMES, cfg: SysIdConfig = SysIdConfig(),
               pla=None) -> dict:
-    """Host-side report of what the data pins down (module docstring): 'sigma_px', 'fitted' (the
-    fitted parameters: value, std, rel_std, unit, identified; conditional on the others), and with
-    `jac_all` (the jacobian over `all_names` at the fitted plant `pla`) 'all' (marginal 1-sigma
-    under uniform priors) and 'eigen' (eigenvalues and unit eigenvectors of the Fisher information
-    in normalised coordinates, stiffest first)."""
+    """Host-side report of what the data pins down (module docstring): 'sigma_px', 'converged'
+    (the fit's predicted decrease within tolerance), 'fitted' (the fitted parameters: value; std =
+    the larger of the noise-limited std_noise (marginal, with the range prior) and the reach of
+    the plausible points, in quadrature with std_optimisation, the remaining step
+    (`optimisation_error`); rel_std, unit; converged: std_optimisation <= std_noise; identified:
+    converged and std within `resolution`), and with `jac_all` (the jacobian over
+    `all_names` at the fitted plant `pla`) 'all' (what the data could pin down of every ranged
+    parameter: marginal noise-limited 1-sigma) and 'eigen' (eigenvalues and unit eigenvectors of the
+    Fisher information in normalised coordinates, stiffest first)."""
     jac = np.asarray(fit.jac, np.float64)
     sigma = max(float(fit.rms_px), cfg.sigma_px)
-    jtj = jac.T @ jac / sigma**2
+    stat, cov = _sigma_unit(jac.T @ jac / sigma**2)
+    step, reach = optimisation_error(fit, sigma, cov)
     u = np.asarray(fit.u, np.float64)
-    out = {"sigma_px": sigma, "rms_px": float(fit.rms_px), "fitted": _describe(fit_names, u, _sigma_unit(jtj),
-                                                                               cfg.resolution)}
+    out = {"sigma_px": sigma, "rms_px": float(fit.rms_px), "converged": bool(fit.converged),
+           "predicted_decrease_px2": float(fit.predicted),
+           "fitted": _describe(fit_names, u, np.sqrt(np.maximum(stat, reach)**2 + step**2), cfg.resolution, step,
+                               stat, reach)}
     if jac_all is not None:
         ja = np.asarray(jac_all, np.float64)
         info = ja.T @ ja / sigma**2
         u_all = np.asarray(to_unit(all_names, pla), np.float64)
-        out["all"] = _describe(all_names, u_all, _sigma_unit(info, prior_std=1.0 / math.sqrt(12.0)), cfg.resolution)
+        out["all"] = _describe(all_names, u_all, _sigma_unit(info)[0], cfg.resolution)
         w, v = np.linalg.eigh(info)
         order = np.argsort(w)[::-1]
         out["eigen"] = [{"value": float(w[i]), "vector": {n: round(float(v[j, i]), 4) for j, n in enumerate(all_names)}}

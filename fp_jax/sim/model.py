@@ -44,17 +44,27 @@ def mjcf(cfg: SimConfig, pla: PLA = PLA()) -> str:
     bed_z = -r if cfg.bed_z is None else cfg.bed_z
     m0 = float(pla.density) * np.pi * r**2 * l * cfg.mass_scale
     bodies, eqs, tendons = [], [], []
+    # The constraint solve starts from the unconstrained accelerations, not from the last
+    # substep's (warm start off): from a warm start the one Newton step is tiny and its line-search
+    # length is ill-conditioned in float32 (its derivative scales as 1 / |step|), which makes
+    # reverse-mode derivatives wrong by up to 400x in a substep; from the unconstrained start the
+    # step is the whole constraint response, solved exactly where the active set holds.
     # Soft constraints: violation ~ (1 - d) timeconst^2 * load / mass. d = 0.99 is as stiff as
     # float32 Newton stays well conditioned. Constant impedance with a 10 m width: MJX evaluates
     # power(1 - |pos|/width, p) in a masked branch, whose gradient is NaN once |pos| > width.
     stiff = 'solref="0.01 1" solimp="0.99 0.99 10"'
     for i in range(n):
+        # Segment 0 does not touch the bed: its first bead is bonded to the bed by the `bed` pin,
+        # and a contact at the same end would fight the pin (a bead thicker than the nozzle sits
+        # in the bed and is pushed out against it; one just touching toggles the contact), which
+        # loads the neighbour connect and opens its gap. Its far end rests on segment 1's contact.
+        contype = 0 if i == 0 else 1
         bodies.append(
             f'<body name="seg{i}"><joint name="x{i}" type="slide" axis="1 0 0"/>'
             f'<joint name="z{i}" type="slide" axis="0 0 1"/>'
             f'<joint name="a{i}" type="hinge" axis="0 -1 0"/>'
             f'<geom name="cap{i}" type="capsule" fromto="0 0 0 {l} 0 0" size="{r}" '
-            f'mass="{m0}" contype="1" conaffinity="0" {stiff} rgba="0.9 0.9 0.85 1"/></body>'
+            f'mass="{m0}" contype="{contype}" conaffinity="0" {stiff} rgba="0.9 0.9 0.85 1"/></body>'
         )
     conn = 'solref="0.01 1" solimp="0.99 0.99 10"'
     eqs.append(f'<connect name="bed" body1="seg0" anchor="0 0 0" {conn}/>')
@@ -69,7 +79,9 @@ def mjcf(cfg: SimConfig, pla: PLA = PLA()) -> str:
         )
     return f"""<mujoco model="fp_jax_filament">
   <option timestep="{cfg.dt_max}" gravity="0 0 0" integrator="implicitfast" solver="Newton"
-          iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}"/>
+          iterations="{cfg.solver_iterations}" ls_iterations="{cfg.ls_iterations}">
+    <flag warmstart="disable"/>
+  </option>
   <worldbody>
     <light pos="0 -0.3 0.3" dir="0 1 -1"/>
     <geom name="bed" type="plane" pos="0 0 {bed_z}" size="0.3 0.3 0.01" contype="0" conaffinity="1" {stiff}

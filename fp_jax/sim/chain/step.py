@@ -286,6 +286,20 @@ def _update_gradient(m, d, ctx, m_tri, efc: Rows, method):
     return ctx.replace(grad=grad, Mgrad=mgrad)
 
 
+def _linesearch(m, d, ctx, efc: Rows):
+    """MJX's line search with its step length alpha held constant under differentiation (the
+    step's value is MJX's). From the unconstrained start, with equality rows and a fixed contact
+    set the cost is quadratic and the exact line search gives alpha = 1 whatever the inputs, so
+    its derivative is 0; float32 reverse mode instead returns round-off amplified by the
+    conditioning of the two sums whose ratio alpha is (measured: 0.4 % of a gradient component).
+    Where a contact switches along the search line, alpha's own sensitivity is left out."""
+    new = P.linesearch(m, d, ctx)
+    s = ctx.search
+    alpha = jax.lax.stop_gradient(jnp.dot(new.qacc - ctx.qacc, s) / jnp.maximum(jnp.dot(s, s), mujoco.mjMINVAL))
+    return new.replace(qacc=ctx.qacc + alpha * s, Ma=ctx.Ma + alpha * P.support.mul_m(m, d, s),
+                       Jaref=ctx.Jaref + alpha * (efc @ s))
+
+
 def solve(m, d, method: str = "pcr", efc: Rows | None = None):
     """`solver.solve` (Newton, pyramidal) with the block-tridiagonal Hessian solve and the
     compressed J in every matvec (MJX's own Context / line search / constraint update run with
@@ -306,7 +320,7 @@ def solve(m, d, method: str = "pcr", efc: Rows | None = None):
         return ~done
 
     def body(ctx, with_gradient=True):
-        ctx = P.linesearch(m, d, ctx)
+        ctx = _linesearch(m, d, ctx, efc)
         ctx = P.update_constraint(m, d, ctx)
         if with_gradient:
             ctx = _update_gradient(m, d, ctx, m_tri, efc, method)
