@@ -4,7 +4,8 @@ loop's pieces (`fp_jax.hardware.rig_steps`: calibration, background frame, the O
 env's action clip then the rig's `safety` clip; the driver refuses anything outside its limits).
 
 `RigPrinter(policy_fn, policy_params)` prints once: clear the bed (the simulated rig clears it, on
-a real rig the operator is asked), move to the start, extrude, per move the policy's action, the
+a real rig the operator is asked), then take the empty scene's background frame (the nozzle out of
+view, as the hardware loop does), move to the start, extrude, per move the policy's action, the
 clipped command, a frame and its state; after the last move the extruder stops and the strand
 cools for the env's settle time before the last frame. The policy is evaluated on the env's
 reset state with only the move index `t` set, so it must be open-loop (a function of t and its
@@ -113,8 +114,10 @@ class RigPrinter:
         self.used += 1
         rig, env, cfg = self.rig, self.env, self.config
         try:
-            background = rig_steps.background_frame(rig, cfg, self.params.camera, self.used)
+            # the bed first: a background frame that still shows the last print would remove the
+            # new strand wherever it retraces the old one
             rig_steps.prepare_bed(rig, cfg, self.used, self._prompt)
+            background = rig_steps.background_frame(rig, cfg, self.params.camera, self.used)
             start = np.asarray(self.params.points[0], np.float64)
             rig.arm.move_to(float(start[0]), float(start[1]), cfg.travel_speed_m_s)
             rig.extruder.extrude(env.ve)

@@ -262,7 +262,7 @@ def plausibility(state: np.ndarray, edges: np.ndarray, cfg: VisionConfig = Visio
         return ""
     if v_bed is not None and v_bed < state.shape[0] and rows[-1] < v_bed - cfg.bed_margin_px - 1 - cfg.bed_reach_px:
         return (f"the strand ends at row {rows[-1]}, {v_bed - rows[-1]:.0f} px above the bed it is pinned to "
-                "(hidden or torn)")
+                "(hidden: by clutter, or by a background frame that still shows an earlier print; or torn)")
     e = edges > 0
     cols = np.arange(e.shape[1])
     span = (np.where(e, cols, -1).max(1) - np.where(e, cols, e.shape[1]).min(1) + 1)[rows]
