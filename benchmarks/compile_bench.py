@@ -16,7 +16,7 @@ import json
 import time
 
 from benchmarks.filament_bench import command, machine
-from benchmarks.train_bench import make_task
+from benchmarks.train_bench import check_training_flags, make_task
 from experiments.cli import parse, run_dir
 
 
@@ -44,16 +44,7 @@ class CompileBenchConfig:
 
     def check(self):
         """ValueError naming the flag of the first bad setting; returns self."""
-        if not self.seeds or min(self.seeds) < 1:
-            raise ValueError(f"--seeds must be counts >= 1, got {self.seeds}")
-        if self.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.n_steps < 2:
-            raise ValueError(f"--n-steps must be >= 2, got {self.n_steps}")
-        if not (self.ve > 0 and self.h_conv > 0):
-            raise ValueError("--ve and --h-conv must be > 0")
-        if self.substep_loop not in ("while", "scan", "fixed"):
-            raise ValueError(f"--substep-loop must be while, scan or fixed, got {self.substep_loop!r}")
+        check_training_flags(self)
         return self
 
 

@@ -229,6 +229,21 @@ def table(results: list[dict]) -> str:
     return "\n".join(rows)
 
 
+def check_training_flags(cfg) -> None:
+    """ValueError naming the first bad one of the training flags this benchmark and
+    `benchmarks.compile_bench` share (--seeds, --episodes, --n-steps, --ve, --h-conv, --substep-loop)."""
+    if not cfg.seeds or min(cfg.seeds) < 1:
+        raise ValueError(f"--seeds must be counts >= 1, got {cfg.seeds}")
+    if cfg.episodes < 1:
+        raise ValueError(f"--episodes must be >= 1, got {cfg.episodes}")
+    if cfg.n_steps < 2:
+        raise ValueError(f"--n-steps must be >= 2, got {cfg.n_steps}")
+    if not (cfg.ve > 0 and cfg.h_conv > 0):
+        raise ValueError("--ve and --h-conv must be > 0")
+    if cfg.substep_loop not in ("while", "scan", "fixed"):
+        raise ValueError(f"--substep-loop must be while, scan or fixed, got {cfg.substep_loop!r}")
+
+
 @dataclasses.dataclass(frozen=True)
 class TrainBenchConfig:
     """The training to time (the semicircle task) and where the results go."""
@@ -246,18 +261,9 @@ class TrainBenchConfig:
 
     def check(self):
         """ValueError naming the flag of the first bad setting; returns self."""
-        if self.episodes < 1:
-            raise ValueError(f"--episodes must be >= 1, got {self.episodes}")
-        if self.n_steps < 2:
-            raise ValueError(f"--n-steps must be >= 2, got {self.n_steps}")
-        if not self.seeds or min(self.seeds) < 1:
-            raise ValueError(f"--seeds must be counts >= 1, got {self.seeds}")
+        check_training_flags(self)
         if self.sb3_seeds < 0:
             raise ValueError(f"--sb3-seeds must be >= 0, got {self.sb3_seeds}")
-        if not (self.ve > 0 and self.h_conv > 0):
-            raise ValueError("--ve and --h-conv must be > 0")
-        if self.substep_loop not in ("while", "scan", "fixed"):
-            raise ValueError(f"--substep-loop must be while, scan or fixed, got {self.substep_loop!r}")
         return self
 
 

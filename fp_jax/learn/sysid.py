@@ -308,14 +308,6 @@ def make_identify(model: model_print.Model, cfg: SysIdConfig):
     return identify
 
 
-def _fd_jacobian(f, u, h):
-    """(f(u), jacobian (R, P)) by central differences of step h, the 2P + 1 evaluations vmapped."""
-    p = u.shape[0]
-    du = h * jnp.eye(p, dtype=u.dtype)
-    r = jax.vmap(f)(jnp.concatenate([u[None], u[None] + du, u[None] - du], 0))
-    return r[0], ((r[1:p + 1] - r[p + 1:]) / (2.0 * h)).T
-
-
 def make_jacobian(model: model_print.Model, cfg: SysIdConfig, names=REPORT_NAMES):
     """`jacobian(params, pla, actions, states, traces=None) -> (R, len(names))`: the residual
     jacobian in the normalised coordinates of `names` at the plant `pla`, for `curvature`."""
@@ -323,7 +315,9 @@ def make_jacobian(model: model_print.Model, cfg: SysIdConfig, names=REPORT_NAMES
 
     def jacobian(params, pla, actions, states, traces=None):
         u = to_unit(names, pla)
-        return _fd_jacobian(lambda x: residuals(params, x, pla, actions, states, traces), u, cfg.fd_step)[1]
+        res = jax.vmap(lambda x: residuals(params, x, pla, actions, states, traces))(
+            sysid_search.stencil(u, cfg.fd_step))
+        return sysid_search.central_jacobian(res, cfg.fd_step)
 
     return jacobian
 

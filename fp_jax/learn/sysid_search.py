@@ -53,6 +53,18 @@ class Search:
     evals_cost: jax.Array  # (rounds x E,)
 
 
+def stencil(u, h):
+    """(2P, P) central-difference points u + h e_i (rows 0..P-1), then u - h e_i."""
+    eye = h * jnp.eye(u.shape[-1], dtype=u.dtype)
+    return jnp.concatenate([u[None] + eye, u[None] - eye], 0)
+
+
+def central_jacobian(res, h):
+    """(R, P) jacobian from the residuals (2P, R) at the `stencil` points."""
+    p = res.shape[0] // 2
+    return ((res[:p] - res[p:]) / (2.0 * h)).T
+
+
 def _free(u, g):
     """1 for coordinates not held on a bound by a gradient pointing out of the box."""
     held = ((u <= 0.0) & (g > 0)) | ((u >= 1.0) & (g < 0))
@@ -116,7 +128,6 @@ def search(evaluate, screen_u, starts: int, iterations: int, h: float, damping: 
     n_screen = -(-m // e)
     pad = jnp.concatenate([screen_u, jnp.tile(screen_u[:1], (n_screen * e - m, 1))], 0)
     max_rounds = n_screen + 1 + 2 * iterations + probes
-    eye = h * jnp.eye(p, dtype=screen_u.dtype)
     r_shape = jax.eval_shape(evaluate, pad[:e]).shape[-1] if r_size is None else int(r_size)
     f32 = screen_u.dtype
     state = {
@@ -131,10 +142,10 @@ def search(evaluate, screen_u, starts: int, iterations: int, h: float, damping: 
     }
 
     def points(s):
-        stencil = jnp.concatenate([s["u"][:, None] + eye[None], s["u"][:, None] - eye[None]], 1)  # (S, 2P, P)
+        stencils = jax.vmap(lambda u: stencil(u, h))(s["u"])  # (S, 2P, P)
         fan, lam_of, is_weak = jax.vmap(_fan)(s["u"], s["r"], s["jac"], s["lam"], s["reach"])
         probe = jax.vmap(lambda u, j, lv: _probe(u, j, sigma, lv, h))(s["u"], s["jac"], s["level"])
-        lm = jnp.where(s["need_jac"][:, None, None], stencil, jnp.where(s["probing"][:, None, None], probe, fan))
+        lm = jnp.where(s["need_jac"][:, None, None], stencils, jnp.where(s["probing"][:, None, None], probe, fan))
         scr = jax.lax.dynamic_slice_in_dim(pad, jnp.minimum(s["k"], n_screen - 1) * e, e).reshape(starts, b, p)
         return jnp.where(s["k"] < n_screen, scr, lm), lam_of, is_weak
 
@@ -161,7 +172,7 @@ def search(evaluate, screen_u, starts: int, iterations: int, h: float, damping: 
             best = jnp.argmin(jnp.where(mine, scr_c[None, :m], jnp.inf), axis=1)
         # a jacobian round
         got_jac = s["need_jac"] & active
-        jac = jnp.where(got_jac[:, None, None], jnp.moveaxis((res[:, :p] - res[:, p:]) / (2.0 * h), 1, 2), s["jac"])
+        jac = jnp.where(got_jac[:, None, None], jax.vmap(lambda x: central_jacobian(x, h))(res), s["jac"])
         # a fan or probe round: the best point, if it lowers the cost (a probe: by more than tol)
         i = jnp.argmin(c, axis=1)
         c_best = jnp.take_along_axis(c, i[:, None], 1)[:, 0]
