@@ -26,7 +26,7 @@ import numpy as np
 from experiments.cli import parse, require_positive, run_dir
 from fp_jax.jax_setup import enable_compilation_cache
 from fp_jax.learn import ddpg, train
-from fp_jax.learn.progress import Progress
+from fp_jax.learn.progress import FIELDS, Progress
 from fp_jax.task import rollout
 from fp_jax.task.tasks import TASKS, get_task
 
@@ -166,25 +166,41 @@ def run(cfg: ExperimentConfig) -> dict:
         params, ilc_summary = ilc_feedforward(cfg, env, params)
     tcfg = train.TrainConfig(n_episodes=cfg.episodes, max_updates_per_step=int(cfg.hyper.updates_per_step))
     progress = Progress(cfg.episodes, cfg.seeds, name)
-    train_fn = train.make_train(tcfg, env, progress)
+    init_fn, episode_fn = train.make_train_parts(tcfg, env)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
 
-    def train_and_evaluate(key):
-        ts, m = train_fn(key, cfg.hyper, params)
-        return m, noise_free(env, params, train.greedy_policy(env, ts.ddpg)), ts.ddpg
+    def evaluate(ts):
+        """The noise-free learned and feedforward prints as one batch of two (one compiled print
+        for both)."""
+        learned, ff = train.greedy_policy(env, ts.ddpg), rollout.feedforward_policy(env)
+        evals = jax.vmap(lambda g: noise_free(env, params, lambda s: jnp.where(g, learned(s), ff(s))))(
+            jnp.array([True, False]))
+        return jax.tree_util.tree_map(lambda x: x[0], evals), jax.tree_util.tree_map(lambda x: x[1], evals)
 
     sc = env.sim_config
     print(f"[{name}] {cfg.seeds} seeds x {cfg.episodes} episodes x {env.n_steps} moves, ve {1e3 * env.ve:g} mm/s, "
           f"h {float(params.pla.h_conv):g} W/m2K, N={sc.n_segments} segments, {sc.substeps} substeps/move on "
           f"{jax.devices()[0].platform}; compiling...", flush=True)
     t0 = time.time()
-    program = jax.jit(jax.vmap(train_and_evaluate)).lower(keys).compile()
-    ff_program = jax.jit(lambda p: noise_free(env, p, rollout.feedforward_policy(env))).lower(params).compile()
+    # one program per part, episodes in a host loop: progress lines without a host callback in the
+    # programs, so the persistent compilation cache serves them on the next run
+    init_p = jax.jit(jax.vmap(lambda k: init_fn(k, cfg.hyper, params))).lower(keys).compile()
+    ts_shape = jax.eval_shape(jax.vmap(lambda k: init_fn(k, cfg.hyper, params)), keys)
+    episode_p = jax.jit(jax.vmap(lambda ts: episode_fn(ts, cfg.hyper, params)), donate_argnums=0).lower(
+        ts_shape).compile()
+    eval_p = jax.jit(jax.vmap(evaluate)).lower(ts_shape).compile()
     t_compile = time.time() - t0
     print(f"[{name}] compiled in {t_compile:.0f} s; training", flush=True)
     progress.start()
-    metrics, (g_corr, g_dev, g_div), policies = program(keys)
-    ff_corr, ff_dev, ff_div = ff_program(params)
+    ts, per_episode = init_p(keys), []
+    for e in range(cfg.episodes):
+        ts, m = episode_p(ts)
+        per_episode.append(m)
+        progress(np.full(cfg.seeds, e + 1), *(m[f] for f in FIELDS))
+    metrics = jax.tree_util.tree_map(lambda *x: jnp.stack(x, 1), *per_episode)  # (seeds, episodes, ...)
+    (g_corr, g_dev, g_div), ff_eval = eval_p(ts)
+    policies = ts.ddpg
+    ff_corr, ff_dev, ff_div = jax.tree_util.tree_map(lambda x: x[0], ff_eval)  # the same print for every seed
     metrics, g_corr, g_dev, g_div, ff_corr, ff_dev, ff_div = jax.device_get(
         (metrics, g_corr, g_dev, g_div, ff_corr, ff_dev, ff_div))
     wall = time.time() - t0

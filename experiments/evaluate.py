@@ -315,10 +315,25 @@ def merge(cfg: EvalConfig, out_dir: Path) -> dict:
                       "wall_s": {k: v for p in parts for k, v in p["wall_s"].items()},
                       "wall_s_total": sum(p["wall_s_total"] for p in parts),
                       "pretrained": {k: v for p in parts for k, v in p["pretrained"].items()},
-                      "summary": summarise(rows, tasks, n_plants, prints), "rows": rows}
+                      "tasks_done": tasks, "summary": summarise(rows, tasks, n_plants, prints), "rows": rows}
     (out_dir / "results.json").write_text(json.dumps(finite_or_null(result), indent=1))
     plot(out_dir / "settled_deviation.png", rows, tasks, n_plants, prints)
     print(f"[evaluate] merged {len(parts)} runs ({', '.join(tasks)}); wrote {out_dir / 'results.json'}")
+    return result
+
+
+def save(cfg: EvalConfig, out_dir: Path, rows: list, names: list, meta: dict, walls: dict, t_start: float) -> dict:
+    """results.json of the tasks done so far (written after every task, so a run stopped part-way
+    keeps what it measured)."""
+    result = {
+        "command": command("experiments.evaluate"),
+        "machine": machine(),
+        "config": dataclasses.asdict(cfg), "plants": plants_lib.heldout_plants(cfg.plants),
+        "plants_note": "held-out split; each task prints at its registry speed (the plants' ve is not used)",
+        "pretrained": meta, "wall_s": walls, "wall_s_total": time.time() - t_start,
+        "tasks_done": names, "summary": summarise(rows, names, cfg.plants, cfg.prints), "rows": rows,
+    }
+    (out_dir / "results.json").write_text(json.dumps(finite_or_null(result), indent=1))
     return result
 
 
@@ -352,20 +367,14 @@ def run(cfg: EvalConfig) -> dict:
                                 tag=task.name)
         walls[task.name] = time.time() - t0
         rows += case_rows(task.name, vals, res, lrn)
+        done = [t.name for t in tasks if t.name in walls]
         for m in cfg.methods:
             if m not in LEARNERS:
+                save(cfg, out_dir, rows, done, meta, walls, t_start)
                 rows += protocol_rows(m, PROTOCOL_METHODS[m], case, task.name, vals, plas, cfg)
+        result = save(cfg, out_dir, rows, done, meta, walls, t_start)
     names = [t.name for t in tasks]
-    summary = summarise(rows, names, cfg.plants, cfg.prints)
-    result = {
-        "command": command("experiments.evaluate"),
-        "machine": machine(),
-        "config": dataclasses.asdict(cfg), "plants": plants_lib.heldout_plants(cfg.plants),
-        "plants_note": "held-out split; each task prints at its registry speed (the plants' ve is not used)",
-        "pretrained": meta, "wall_s": walls, "wall_s_total": time.time() - t_start,
-        "summary": summary, "rows": rows,
-    }
-    (out_dir / "results.json").write_text(json.dumps(finite_or_null(result), indent=1))
+    summary = result["summary"]
     plot(out_dir / "settled_deviation.png", rows, names, cfg.plants, cfg.prints)
     for t in names:
         s = summary[t]

@@ -78,7 +78,10 @@ def test_own_count_move_equals_a_step_at_that_count(sim):
         assert not bool(s.dt_exceeded)
     np.testing.assert_allclose(float(s2.time), 2 * 0.08, rtol=1e-5)  # the moves' own durations
     assert np.all(np.isfinite(np.asarray(g_scan))) and float(jnp.abs(g_ref).max()) > 0
-    chex.assert_trees_all_close(g_scan, g_ref, rtol=2e-3, atol=1e-6)  # float32 reverse mode: 5e-4 measured
+    # float32 reverse mode: each component within 2e-3 of itself or 1e-5 of the largest one (a small
+    # component, 1.9e-3 beside 8.0, differed by 7e-7 of the largest on one CPU: rounding, not a no-op row)
+    scale = float(jnp.abs(g_ref).max())
+    chex.assert_trees_all_close(g_scan, g_ref, rtol=2e-3, atol=1e-5 * scale)
 
 
 def test_move_longer_than_the_budget_reports_dt_exceeded(sim):

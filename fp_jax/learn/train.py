@@ -169,6 +169,81 @@ def greedy_policy(env, ddpg_state: DDPGState):
     return lambda s: policy_action(ddpg_state, s.obs, env.feedforward(s))
 
 
+def make_train_parts(config: TrainConfig, env, progress: Progress | None = None):
+    """The two halves of `make_train`'s training: `init(key, hyper, env_params) -> TrainState`
+    and `episode(ts, hyper, env_params) -> (ts, metrics of one episode)` (both jittable and
+    vmappable; `progress` as for `make_train`). A host loop of jitted episodes can report
+    progress between calls instead, with no host callback in the program, so that the
+    persistent compilation cache keeps it (JAX does not cache programs with host callbacks)."""
+    L = env.episode_length
+    if not (isinstance(L, int) and L >= 1):
+        raise ValueError(f"env.episode_length must be a positive int, got {L!r}")
+
+    def init(key: jax.Array, hyper: Hyper, env_params) -> TrainState:
+        k_init, k_env, k_run = jax.random.split(key, 3)
+        env_state = env.reset(k_env, env_params)
+        # Shapes are static: check the env against its declared dims once, at trace time.
+        if jnp.shape(env_state.obs) != (env.obs_dim,):
+            raise ValueError(f"env.reset(...).obs has shape {jnp.shape(env_state.obs)}, env.obs_dim={env.obs_dim}")
+        if jnp.shape(env.feedforward(env_state)) != (env.act_dim,):
+            raise ValueError(
+                f"env.feedforward(state) has shape {jnp.shape(env.feedforward(env_state))}, env.act_dim={env.act_dim}"
+            )
+        d = ddpg.init(k_init, env.obs_dim, env.act_dim, hyper, config.net, env.action_scale)
+        example = Transition.zeros(env.obs_dim, env.act_dim)
+        return TrainState(
+            ddpg=d,
+            buffer=replay.init(config.buffer_capacity, example),
+            noise=noise.init((env.act_dim,)),
+            env_state=env_state,
+            key=k_run,
+            episode=jnp.int32(0),
+        )
+
+    def episode(ts: TrainState, hyper: Hyper, env_params):
+        train_step = make_train_step(config, env, hyper)
+        key, k_reset, k_steps, k_eval = jax.random.split(ts.key, 4)
+        ts = ts.replace(
+            env_state=env.reset(k_reset, env_params),
+            noise=noise.init((env.act_dim,)),
+            key=key,
+        )
+        ts, m = jax.lax.scan(train_step, ts, jax.random.split(k_steps, L))
+        n_upd = jnp.sum(m["n_updates"])
+        w = m["n_updates"].astype(jnp.float32)
+
+        def per_update_mean(v):
+            return jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0)
+
+        out = {
+            "reward_mean": jnp.mean(m["reward"]),
+            "reward_sum": jnp.sum(m["reward"]),
+            "rewards": m["reward"],
+            "corr_mean": jnp.mean(m["corr"]),
+            "corr_final": m["corr"][-1],
+            "actions": m["action"],
+            "applied_actions": m["applied"],
+            "feedforward": m["feedforward"],
+            "corrections": m["correction"],
+            "critic_loss": per_update_mean(m["critic_loss"]),
+            "actor_loss": per_update_mean(m["actor_loss"]),
+            "q_mean": per_update_mean(m["q_mean"]),
+            "n_updates": n_upd,
+            "n_skipped": jnp.sum(m["n_skipped"]),  # non-finite updates skipped
+            "n_dropped": jnp.sum(m["dropped"]),  # non-finite transitions kept out of the buffer
+            "diverged": jnp.any(m["diverged"]),
+        }
+        if config.record_final_info:
+            out["final_info"] = ts.env_state.info
+        ts = ts.replace(episode=ts.episode + 1 + emit(progress, ts.episode + 1, out))
+        if config.eval_greedy:
+            _, tr = rollout(env, env_params, greedy_policy(env, ts.ddpg), k_eval)
+            out.update(eval_reward_mean=jnp.mean(tr.reward), eval_rewards=tr.reward, eval_actions=tr.action)
+        return ts, out
+
+    return init, episode
+
+
 def make_train(config: TrainConfig, env, progress: Progress | None = None):
     """Returns `train(key, hyper, env_params) -> (TrainState, metrics)`, jittable end to end and
     vmappable over key, hyper and env_params.
@@ -181,72 +256,10 @@ def make_train(config: TrainConfig, env, progress: Progress | None = None):
     eval_reward_mean, eval_rewards, eval_actions; with record_final_info also final_info.
     `progress` (a `fp_jax.learn.progress.Progress`) gets one report per episode while it runs.
     """
-    L = env.episode_length
-    if not (isinstance(L, int) and L >= 1):
-        raise ValueError(f"env.episode_length must be a positive int, got {L!r}")
+    init, episode = make_train_parts(config, env, progress)
 
     def train(key: jax.Array, hyper: Hyper, env_params):
-        train_step = make_train_step(config, env, hyper)
-        k_init, k_env, k_run = jax.random.split(key, 3)
-        env_state = env.reset(k_env, env_params)
-        # Shapes are static: check the env against its declared dims once, at trace time.
-        if jnp.shape(env_state.obs) != (env.obs_dim,):
-            raise ValueError(f"env.reset(...).obs has shape {jnp.shape(env_state.obs)}, env.obs_dim={env.obs_dim}")
-        if jnp.shape(env.feedforward(env_state)) != (env.act_dim,):
-            raise ValueError(
-                f"env.feedforward(state) has shape {jnp.shape(env.feedforward(env_state))}, env.act_dim={env.act_dim}"
-            )
-        d = ddpg.init(k_init, env.obs_dim, env.act_dim, hyper, config.net, env.action_scale)
-        example = Transition.zeros(env.obs_dim, env.act_dim)
-        ts = TrainState(
-            ddpg=d,
-            buffer=replay.init(config.buffer_capacity, example),
-            noise=noise.init((env.act_dim,)),
-            env_state=env_state,
-            key=k_run,
-            episode=jnp.int32(0),
-        )
-
-        def episode(ts: TrainState, _):
-            key, k_reset, k_steps, k_eval = jax.random.split(ts.key, 4)
-            ts = ts.replace(
-                env_state=env.reset(k_reset, env_params),
-                noise=noise.init((env.act_dim,)),
-                key=key,
-            )
-            ts, m = jax.lax.scan(train_step, ts, jax.random.split(k_steps, L))
-            n_upd = jnp.sum(m["n_updates"])
-            w = m["n_updates"].astype(jnp.float32)
-
-            def per_update_mean(v):
-                return jnp.sum(v * w) / jnp.maximum(jnp.sum(w), 1.0)
-
-            out = {
-                "reward_mean": jnp.mean(m["reward"]),
-                "reward_sum": jnp.sum(m["reward"]),
-                "rewards": m["reward"],
-                "corr_mean": jnp.mean(m["corr"]),
-                "corr_final": m["corr"][-1],
-                "actions": m["action"],
-                "applied_actions": m["applied"],
-                "feedforward": m["feedforward"],
-                "corrections": m["correction"],
-                "critic_loss": per_update_mean(m["critic_loss"]),
-                "actor_loss": per_update_mean(m["actor_loss"]),
-                "q_mean": per_update_mean(m["q_mean"]),
-                "n_updates": n_upd,
-                "n_skipped": jnp.sum(m["n_skipped"]),  # non-finite updates skipped
-                "n_dropped": jnp.sum(m["dropped"]),  # non-finite transitions kept out of the buffer
-                "diverged": jnp.any(m["diverged"]),
-            }
-            if config.record_final_info:
-                out["final_info"] = ts.env_state.info
-            ts = ts.replace(episode=ts.episode + 1 + emit(progress, ts.episode + 1, out))
-            if config.eval_greedy:
-                _, tr = rollout(env, env_params, greedy_policy(env, ts.ddpg), k_eval)
-                out.update(eval_reward_mean=jnp.mean(tr.reward), eval_rewards=tr.reward, eval_actions=tr.action)
-            return ts, out
-
-        return jax.lax.scan(episode, ts, None, length=config.n_episodes)
+        return jax.lax.scan(lambda ts, _: episode(ts, hyper, env_params), init(key, hyper, env_params), None,
+                            length=config.n_episodes)
 
     return train

@@ -26,44 +26,48 @@ def _geometry(fil, s: sim.FilamentState):
 
 
 @partial(jax.jit, static_argnums=(0,))
-def _move(env, params, strand, t, action):
-    """One move as the env runs it (`PrintEnv._move`): at its own substep count, or at the
-    budget when env.substep_loop is "fixed". Rows past the count have dt 0 (dropped by the caller)."""
-    a, _ = rollout.clip_action(env, params, strand.nozzle, t, action)
-    if env.substep_loop == "fixed":
-        sched, count = sim.move_schedule(params.sim, strand.nozzle, a), None
-    else:
-        sched, count = sim.own_move_schedule(params.sim, strand.nozzle, a)
-    strand, geo = sim.run_schedule(params.sim, params.pla, strand, sched, lambda s: _geometry(params.sim, s),
-                                   count=count)
-    return strand, geo, sched.dt
+def _replay(env, params, actions):
+    """The whole print as the env runs it, as one scan (one compiled substep): each move clipped
+    as `PrintEnv.step` clips it (`rollout.clip_action`) at its own substep count (or at the
+    budget when env.substep_loop is "fixed"), its dwell (if any), then the settle with the tip
+    held `params.release_s` s. Returns (geometry after every row, dt (K,) s, whether the row ran)."""
+    fil = params.sim
+    strand = sim.init(fil, params.pla, params.points[0])
 
+    def move(nozzle, t_action):
+        a, _ = rollout.clip_action(env, params, nozzle, t_action[0], t_action[1])
+        if env.substep_loop == "fixed":
+            sched = sim.move_schedule(fil, nozzle, a)
+            on = jnp.ones(fil.cfg.substeps, bool)
+        else:
+            sched, k = sim.own_move_schedule(fil, nozzle, a)
+            on = jnp.arange(fil.cfg.substeps) < k
+        end = sched.points[-1]
+        if env.dwell_substeps:
+            wait = jnp.asarray(env.dwell_s, jnp.float32)[t_action[0]]
+            sched = sim.concat(sched, sim.dwell_schedule(fil, end, wait, env.dwell_substeps))
+            on = jnp.concatenate([on, jnp.broadcast_to(wait > 0, (env.dwell_substeps,))])
+        return end, (sched, on)
 
-@partial(jax.jit, static_argnums=(0,))
-def _settle(env, params, strand):
-    """The settle as the env runs it: `env.settle_substeps`, the tip held `params.release_s` s."""
-    sched = sim.settle_schedule(params.sim, strand.nozzle, env.settle_s, env.settle_substeps,
-                                release_s=params.release_s)
-    strand, geo = sim.run_schedule(params.sim, params.pla, strand, sched, lambda s: _geometry(params.sim, s))
-    return strand, geo, sched.dt
+    actions = jnp.asarray(actions, jnp.float32)
+    end, (moves, on) = jax.lax.scan(move, strand.nozzle, (jnp.arange(env.n_steps), actions))
+    flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
+    settle = sim.settle_schedule(fil, end, env.settle_s, env.settle_substeps, release_s=params.release_s)
+    sched = sim.concat(jax.tree_util.tree_map(flat, moves), settle)
+    active = jnp.concatenate([flat(on), jnp.ones(env.settle_substeps, bool)])
+    _, geo = sim.run_schedule(fil, params.pla, strand, sched, lambda s: _geometry(fil, s), active=active,
+                              dt_max=max(env.dt_max, env.settle_dt_max))
+    return geo, sched.dt, active
 
 
 def trace_print(env, params, actions):
     """Replay `actions` (n_steps, 3) (as commanded; clipped here as the env clips them):
     returns (times (K,) s, nodes (K, N+1, 2) m, radius (K, N) m, mask (K, N), nozzle (K, 2) m)
-    for all K substeps of the moves and the settle."""
-    strand = sim.init(params.sim, params.pla, params.points[0])
-    parts, dts = [], []
-    for t in range(env.n_steps):
-        strand, geo, dt = _move(env, params, strand, t, jnp.asarray(actions[t], jnp.float32))
-        keep = np.asarray(dt) > 0  # rows past the move's own substep count did not run
-        parts.append([np.asarray(g)[keep] for g in jax.device_get(geo)])
-        dts.append(np.asarray(dt)[keep])
-    strand, geo, dt = _settle(env, params, strand)
-    parts.append(jax.device_get(geo))
-    dts.append(np.asarray(dt))
-    times = np.cumsum(np.concatenate(dts))
-    nodes, radius, mask, nozzle = (np.concatenate([p[i] for p in parts]) for i in range(4))
+    for all K substeps of the moves, dwells and the settle."""
+    geo, dt, active = jax.device_get(_replay(env, params, jnp.asarray(actions, jnp.float32)))
+    keep = np.asarray(active)
+    times = np.cumsum(np.asarray(dt)[keep])
+    nodes, radius, mask, nozzle = (np.asarray(g)[keep] for g in geo)
     return times, nodes, radius, mask, nozzle
 
 

@@ -32,6 +32,7 @@ from fp_jax.sim.schedule import (
     own_move_schedule,
     path_schedule,
     print_path,
+    run_parts,
     run_schedule,
     settle,
     settle_schedule,
@@ -54,6 +55,6 @@ from fp_jax.sim.strand import (
 __all__ = [
     "FLOW_STOP_TIME_S", "G", "PARK_Z", "PLA", "Filament", "FilamentState", "Schedule", "SimConfig", "body_lengths",
     "build", "centre_line", "check", "concat", "cooling", "dwell", "dwell_schedule", "init", "mj_model", "mjcf",
-    "move", "move_schedule", "move_substeps", "own_move_schedule", "path_schedule", "print_path", "run_schedule", "safe_norm", "segment_ends", "segment_lengths",
+    "move", "move_schedule", "move_substeps", "own_move_schedule", "path_schedule", "print_path", "run_parts", "run_schedule", "safe_norm", "segment_ends", "segment_lengths",
     "segment_mask", "settle", "settle_schedule", "step", "still_air", "straight_strand", "tensions", "with_fan",
 ]

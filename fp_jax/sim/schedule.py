@@ -142,7 +142,7 @@ LOOPS = ("scan", "while")
 
 
 def run_schedule(sim: Filament, pla: PLA, state: FilamentState, schedule: Schedule, observe=None,
-                 count=None, loop: str = "scan", dt_max: float | None = None):
+                 count=None, loop: str = "scan", dt_max: float | None = None, active=None):
     """Run the substeps of `schedule` with one `lax.scan`. Sets `dt_exceeded` when any substep
     is longer than dt_max (s; default `sim.cfg.dt_max`). Returns the state, and `observe(state)`
     after every substep (stacked on a leading axis of length K) when `observe` is given (else None).
@@ -151,7 +151,8 @@ def run_schedule(sim: Filament, pla: PLA, state: FilamentState, schedule: Schedu
     as it is), with `loop` (static) "scan": a scan over all K rows whose rows past `count` are a
     `lax.cond` no-op (reverse-differentiable; unbatched they cost nothing, under `vmap` every row
     is computed), or "while": a `lax.while_loop` of `count` substeps (forward and forward-mode
-    only; under `vmap` it runs to the batch's largest count, no observe)."""
+    only; under `vmap` it runs to the batch's largest count, no observe). `active` (bool (K,), may be
+    traced; scan only, not with `count`): run just the rows where it is True (the rest are no-ops)."""
     if loop not in LOOPS:
         raise ValueError(f"loop must be one of {LOOPS}, got {loop!r}")
     too_long = jnp.any(schedule.dt > (sim.cfg.dt_max if dt_max is None else dt_max) * 1.0001)
@@ -159,6 +160,10 @@ def run_schedule(sim: Filament, pla: PLA, state: FilamentState, schedule: Schedu
     def sub(s, x):
         return _substep(sim, pla, s, x.points, x.dt, x.extruding, x.hold)
 
+    if active is not None:
+        if count is not None or loop != "scan":
+            raise ValueError('run_schedule: `active` goes with loop="scan" and no count')
+        count = jnp.int32(schedule.dt.shape[0])
     if count is None:
         def body(s, x):
             s = sub(s, x)
@@ -168,7 +173,8 @@ def run_schedule(sim: Filament, pla: PLA, state: FilamentState, schedule: Schedu
     elif loop == "scan":
         def body(s, ix):
             i, x = ix
-            s = jax.lax.cond(i < count, sub, lambda s, x: s, s, x)
+            on = i < count if active is None else active[i]
+            s = jax.lax.cond(on, sub, lambda s, x: s, s, x)
             return s, None if observe is None else observe(s)
 
         state, trace = jax.lax.scan(body, state, (jnp.arange(schedule.dt.shape[0]), schedule))
@@ -183,6 +189,38 @@ def run_schedule(sim: Filament, pla: PLA, state: FilamentState, schedule: Schedu
 
         state, trace = jax.lax.while_loop(lambda c: c[0] < k, body, (jnp.int32(0), state))[1], None
     return state.replace(dt_exceeded=state.dt_exceeded | too_long), trace
+
+
+def run_parts(sim: Filament, pla: PLA, state: FilamentState, parts) -> FilamentState:
+    """Several schedules back to back in ONE `lax.while_loop`, so the substep is compiled once
+    for all of them: `parts` is a sequence of (schedule, count, dt_max) with `count` (int, may be
+    traced) the rows of that schedule to run (clipped to its length) and dt_max (s, None: the
+    model's) its `dt_exceeded` limit. The same substeps as `run_schedule(..., count, "while")` of
+    each part in turn (forward and forward-mode only; under `vmap` it runs to the batch's largest
+    total)."""
+    if not parts:
+        return state
+    counts = jnp.stack([jnp.minimum(jnp.asarray(c, jnp.int32), s.dt.shape[0]) for s, c, _ in parts])
+    ends = jnp.cumsum(counts)
+    starts = ends - counts
+    too_long = jnp.any(jnp.stack([jnp.any(s.dt > (sim.cfg.dt_max if m is None else m) * 1.0001)
+                                  for s, _, m in parts]))
+
+    def row(i):
+        x = None
+        for p, (sched, _, _) in enumerate(parts):
+            j = jnp.clip(i - starts[p], 0, sched.dt.shape[0] - 1)
+            xp = jax.tree_util.tree_map(lambda a: a[j], sched)
+            x = xp if x is None else jax.tree_util.tree_map(lambda a, b: jnp.where(i >= starts[p], b, a), x, xp)
+        return x
+
+    def body(c):
+        i, s = c
+        x = row(i)
+        return i + 1, _substep(sim, pla, s, x.points, x.dt, x.extruding, x.hold)
+
+    state = jax.lax.while_loop(lambda c: c[0] < ends[-1], body, (jnp.int32(0), state))[1]
+    return state.replace(dt_exceeded=state.dt_exceeded | too_long)
 
 
 def step(sim: Filament, pla: PLA, state: FilamentState, command) -> FilamentState:

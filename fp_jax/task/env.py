@@ -104,8 +104,8 @@ class PrintEnv:
     max_correction_step_m: float | None = None
     release_s: float = 0.0
     dwell_s: tuple[float, ...] = ()
-    # how a move's substeps run (static): "while" (each move its own count, `sim.move`; forward
-    # only), "scan" (the same counts, reverse-differentiable), "fixed" (every move the budget
+    # how a move's substeps run (static): "while" (each move its own count, with its dwell and
+    # the settle in one loop, `sim.run_parts`; forward only), "scan" (the same counts, reverse-differentiable), "fixed" (every move the budget
     # `sim_config.substeps`)
     substep_loop: str = "while"
     # s, the settle's substep bound: the released strand only droops and cools, and its settled
@@ -246,18 +246,38 @@ class PrintEnv:
     def step(self, state: State, action) -> State:
         params = state.params
         a, clipped = self.clip_action(state, action)
-        strand = self._move(params, state.strand, a)
-        if self.dwell_substeps:
-            wait = jnp.asarray(self.dwell_s, jnp.float32)[state.t]
-            strand = jax.lax.cond(
-                wait > 0, lambda s: sim.run_schedule(params.sim, params.pla, s, sim.dwell_schedule(
-                    params.sim, s.nozzle, wait, self.dwell_substeps))[0], lambda s: s, strand)
         last = state.t == self.n_steps - 1
-        strand = self._settle(params, strand, last)
+        if self.substep_loop == "while":
+            strand = self._physics_while(params, state.strand, a, state.t, last)
+        else:
+            strand = self._move(params, state.strand, a)
+            if self.dwell_substeps:
+                wait = jnp.asarray(self.dwell_s, jnp.float32)[state.t]
+                strand = jax.lax.cond(
+                    wait > 0, lambda s: sim.run_schedule(params.sim, params.pla, s, sim.dwell_schedule(
+                        params.sim, s.nozzle, wait, self.dwell_substeps))[0], lambda s: s, strand)
+            strand = self._settle(params, strand, last)
         return self.finish_step(state, strand, clipped, a)
 
+    def _physics_while(self, params: EnvParams, strand, a, t, last):
+        """The move at its own substep count, its dwell (if any) and, after the last move, the
+        settle, as one `sim.run_parts` loop: one compiled substep for all three, and a batch of
+        envs pays for each part only where some env runs it (a `lax.cond` under `vmap` runs both
+        branches at every move)."""
+        move, k = sim.own_move_schedule(params.sim, strand.nozzle, a)
+        end = move.points[-1]  # where the move leaves the nozzle (rows past k sit at the target)
+        parts = [(move, k, None)]
+        if self.dwell_substeps:
+            wait = jnp.asarray(self.dwell_s, jnp.float32)[t]
+            parts.append((sim.dwell_schedule(params.sim, end, wait, self.dwell_substeps),
+                          jnp.where(wait > 0, self.dwell_substeps, 0), None))
+        parts.append((sim.settle_schedule(params.sim, end, self.settle_s, self.settle_substeps,
+                                          release_s=params.release_s),
+                      jnp.where(last, self.settle_substeps, 0), self.settle_dt_max))
+        return sim.run_parts(params.sim, params.pla, strand, parts)
+
     def _move(self, params: EnvParams, strand, a):
-        """One move: at its own substep count (`sim.move`), or at the budget ("fixed")."""
+        """One move ("scan" and "fixed"): at its own substep count (`sim.move`), or at the budget."""
         if self.substep_loop == "fixed":
             return sim.step(params.sim, params.pla, strand, a)
         return sim.move(params.sim, params.pla, strand, a, self.substep_loop)
@@ -268,19 +288,12 @@ class PrintEnv:
         return max(1, math.ceil(self.settle_s / self.settle_dt_max - 1e-9))
 
     def _settle(self, params: EnvParams, strand, last):
-        """The settle after the last move, in `settle_substeps`. "while": a loop of all of them
-        at the last move and none before, so a batch of envs at the same move pays for it once
-        (a `lax.cond` under `vmap` runs both branches at every move)."""
+        """The settle after the last move ("scan" and "fixed"), in `settle_substeps`, under a
+        `lax.cond` (reverse-differentiable; under `vmap` it runs at every move)."""
         sched = sim.settle_schedule(params.sim, strand.nozzle, self.settle_s, self.settle_substeps,
                                     release_s=params.release_s)
-
-        def settle(s, count=None, loop="scan"):
-            return sim.run_schedule(params.sim, params.pla, s, sched, count=count, loop=loop,
-                                    dt_max=self.settle_dt_max)[0]
-
-        if self.substep_loop != "while":
-            return jax.lax.cond(last, settle, lambda s: s, strand)
-        return settle(strand, jnp.where(last, self.settle_substeps, 0), "while")
+        return jax.lax.cond(last, lambda s: sim.run_schedule(params.sim, params.pla, s, sched,
+                                                             dt_max=self.settle_dt_max)[0], lambda s: s, strand)
 
     def finish_step(self, state: State, strand, clipped, action, unstable=False) -> State:
         """The part of `step` after the physics: observe the new strand (settled if this was
