@@ -2,7 +2,8 @@
 model prints (`fp_jax.learn.plan`): the same plan parameterisation, the same settled-shape loss,
 the same model (the task's strand on a given plant), from the feedforward plan u = 0.
 
-    gradient: `restarts` vmapped Adam runs of budget / restarts iterations (one print + its gradient each)
+    gradient: `restarts` vmapped Adam runs of budget / restarts iterations (one print + its gradient each),
+              with backtracking and without (`PlanConfig.backtrack`)
     CEM:      `population` plans per generation, budget / population generations (forward prints)
     FD:       central differences in all 3n coordinates, budget / (6n + 1) Adam steps
 
@@ -99,6 +100,8 @@ def main(argv=None):
     fd_steps = max(1, budget // (2 * p + 1))
     searches = {
         "gradient": (plan.make_planner(env, model, cfg), iters * restarts),
+        "gradient_no_backtrack": (plan.make_planner(env, model, dataclasses.replace(cfg, backtrack=False)),
+                                  iters * restarts),
         "cem": (plan.make_cem(env, model, cfg, population, max(1, budget // population)),
                 population * max(1, budget // population)),
         "fd": (plan.make_fd(env, model, cfg, fd_steps), fd_steps * (2 * p + 1)),
@@ -112,11 +115,11 @@ def main(argv=None):
                       "dev_mean_mm": 1e3 * float(res.shape.dev_mean_m),
                       "dev_max_mm": 1e3 * float(res.shape.dev_max_m), "compile_s": t_c, "run_s": t_r,
                       "best_so_far": np.asarray(res.best_so_far).tolist()}
-        print(f"[plan_search] {name:8s}: {prints} prints, best loss {rows[name]['best_loss']:.4g}, settled "
+        print(f"[plan_search] {name:21s}: {prints} prints, best loss {rows[name]['best_loss']:.4g}, settled "
               f"{rows[name]['dev_mean_mm']:.2f} / {rows[name]['dev_max_mm']:.2f} mm (model), compile {t_c:.0f} s, "
               f"run {t_r:.1f} s", flush=True)
     target = rows["cem"]["best_loss"]
-    for name in ("gradient", "fd"):
+    for name in ("gradient", "gradient_no_backtrack", "fd"):
         rows[name]["prints_to_reach_cem_best"] = _first_reach(rows[name]["best_so_far"], target)
     ff = float(jax.jit(plan.make_objective(env, model, cfg))(params, u0, pla).loss)
     summary = {

@@ -178,3 +178,29 @@ def test_planner_improves_on_the_feedforward_and_stays_safe(setup, batch_objecti
     np.testing.assert_array_equal(np.asarray(res.best_so_far), np.minimum.accumulate(np.asarray(res.losses)))
     for x, z, v in np.asarray(plan.decode(env, params, cfg, res.u)):
         check_move(env.workspace, x, z, v)
+
+
+def _bowl(u):
+    """A narrow quadratic bowl (minimum 0 at u = 1) whose Adam steps at lr 0.8 overshoot it."""
+    loss = jnp.sum(jnp.square(u - 1.0) * jnp.array([1.0, 50.0]))
+    shape = plan.Shape(loss=loss, dev_mean_m=loss, dev_max_m=loss, cover_m=loss, max_gap_m=jnp.float32(0.0))
+    return shape, jax.grad(lambda x: jnp.sum(jnp.square(x - 1.0) * jnp.array([1.0, 50.0])))(u)
+
+
+def test_backtracking_returns_to_the_best_plan_after_a_worse_step():
+    """After a step that raised the loss, the next iterate starts from the best plan with half the
+    step: the loss of the iterate after a worse one is below that worse one, and the search ends
+    lower than plain Adam on the same budget (same schedule, same starts)."""
+    cfg = plan.PlanConfig(iterations=12, learning_rate=0.8)
+    run = jax.jit(lambda c, u0: plan.descend(_bowl, u0, c), static_argnums=0)
+    u0 = jnp.zeros(2)
+    best_u, best, losses = jax.device_get(run(cfg, u0))
+    _, plain, plain_losses = jax.device_get(run(dataclasses.replace(cfg, backtrack=False), u0))
+    losses, plain_losses = np.asarray(losses), np.asarray(plain_losses)
+    chex.assert_shape(losses, (12,))
+    assert float(best.loss) == pytest.approx(losses.min()) and float(plain.loss) == pytest.approx(plain_losses.min())
+    worse = np.nonzero(losses[1:] > np.minimum.accumulate(losses)[:-1])[0] + 1  # iterates worse than the best before
+    assert worse.size and np.all(losses[worse[worse < 11] + 1] < losses[worse[worse < 11]])
+    assert np.any(plain_losses[1:] > np.minimum.accumulate(plain_losses)[:-1])  # plain Adam overshoots too
+    assert float(best.loss) < 0.5 * float(plain.loss)
+    np.testing.assert_allclose(np.asarray(best_u), 1.0, atol=0.2)

@@ -16,7 +16,8 @@ to the curve, a p = 4 mean that weighs the worst part (the tip), the distance of
 strand (it must reach the top), and a barrier before the env's tear limit. It is differentiated
 through the whole print and settle of `fp_jax.learn.model_print` (substeps on a fixed arc-length
 grid, so segment emission does not make the loss a staircase). Optimiser: Adam with a cosine step
-decay, restarts vmapped, the best iterate of each restart kept (`make_planner`). Reported beside
+decay and backtracking (a step that made the plan worse is retaken from the best plan at half the
+length), restarts vmapped, the best iterate of each restart kept (`make_planner`). Reported beside
 it: the settled deviation (m) and Eq. 12 of the settled camera state in the model.
 
 `make_cem` and `make_fd` search the same u with the same loss by the cross-entropy method and by
@@ -49,7 +50,9 @@ class PlanConfig:
     speed_max_frac: the speed range (default: the env's limits); scale_m: the length that
     normalises the loss; max_weight, cover_weight: weights of the p = 4 term and of the curve's
     distance to the strand; restarts / iterations / learning_rate / init_spread: the gradient
-    search (starts: u0, u0 at the slowest speed, then u0 + init_spread N(0, 1)); wall_m: softness of the
+    search (starts: u0, u0 at the slowest speed, then u0 + init_spread N(0, 1)); backtrack: after
+    a step that made the plan worse, the next step starts from the best plan with half the step
+    length (grown by 1.5 after each better one, up to the schedule's); wall_m: softness of the
     workspace walls."""
 
     offset_max_m: float = 0.008
@@ -62,6 +65,7 @@ class PlanConfig:
     restarts: int = 4
     iterations: int = 30
     learning_rate: float = 0.1
+    backtrack: bool = True
     init_spread: float = 0.3
     wall_m: float = 2.5e-4
 
@@ -207,13 +211,37 @@ def _trace(losses):
     return flat, jax.lax.cummin(flat)
 
 
+def descend(value_and_grad, u0, cfg: PlanConfig):
+    """Adam on `value_and_grad(u) -> (Shape, gradient)` from u0 for cfg.iterations steps (cosine
+    step decay from cfg.learning_rate; with cfg.backtrack, a step that made the plan worse is
+    retaken from the best plan at half the length, and the length grows by 1.5 after each better
+    one, up to the schedule's). Returns (best u, its Shape, loss of every iterate (iterations,))."""
+    opt = optax.adam(optax.cosine_decay_schedule(cfg.learning_rate, cfg.iterations, alpha=0.1))
+
+    def body(carry, _):
+        u, st, best_u, best, scale = carry
+        shape, g = value_and_grad(u)
+        better = shape.loss < best.loss
+        best_u = jnp.where(better, u, best_u)
+        best = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), shape, best)
+        upd, st = opt.update(g, st, u)
+        if cfg.backtrack:
+            scale = jnp.where(better, jnp.minimum(1.0, 1.5 * scale), 0.5 * scale)
+            u = best_u
+        return (u + scale * upd, st, best_u, best, scale), shape.loss
+
+    u0 = jnp.asarray(u0, jnp.float32)
+    inf = Shape(*(jnp.float32(jnp.inf),) * 5)
+    (_, _, best_u, best, _), losses = jax.lax.scan(body, (u0, opt.init(u0), u0, inf, jnp.float32(1.0)), None,
+                                                   length=cfg.iterations)
+    return best_u, best, losses
+
+
 def make_planner(env, model: model_print.Model, cfg: PlanConfig):
-    """`planner(params, pla, u0 (n, 3), key) -> Search`: Adam on the shape loss from u0, from u0
-    at the slowest speed and from perturbed starts (`restarts` in all), vmapped; iterations x
-    restarts model prints (each with its gradient). Jittable."""
+    """`planner(params, pla, u0 (n, 3), key) -> Search`: Adam on the shape loss (`descend`) from
+    u0, from u0 at the slowest speed and from perturbed starts (`restarts` in all), vmapped;
+    iterations x restarts model prints (each with its gradient). Jittable."""
     objective = make_objective(env, model, cfg)
-    sched = optax.cosine_decay_schedule(cfg.learning_rate, cfg.iterations, alpha=0.1)
-    opt = optax.adam(sched)
 
     def value_and_grad(params, u, pla):
         def loss_and_shape(x):
@@ -225,18 +253,7 @@ def make_planner(env, model: model_print.Model, cfg: PlanConfig):
         return shape, jnp.where(ok, g, 0.0)
 
     def one(params, u0, pla):
-        def body(carry, _):
-            u, st, best_u, best = carry
-            shape, g = value_and_grad(params, u, pla)
-            better = shape.loss < best.loss
-            best_u = jnp.where(better, u, best_u)
-            best = jax.tree_util.tree_map(lambda a, b: jnp.where(better, a, b), shape, best)
-            upd, st = opt.update(g, st, u)
-            return (optax.apply_updates(u, upd), st, best_u, best), shape.loss
-
-        inf = Shape(*(jnp.float32(jnp.inf),) * 5)
-        (_, _, best_u, best), losses = jax.lax.scan(body, (u0, opt.init(u0), u0, inf), None, length=cfg.iterations)
-        return best_u, best, losses
+        return descend(lambda u: value_and_grad(params, u, pla), u0, cfg)
 
     def planner(params, pla, u0, key):
         u0 = jnp.asarray(u0, jnp.float32)
