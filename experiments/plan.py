@@ -37,9 +37,10 @@ from fp_jax.task import curves
 from fp_jax.task.tasks import TASKS, get_task
 
 QUICK = {"n_steps": 6, "settle_s": 3.0, "restarts": 1, "iterations": 8, "screen": 4, "starts": 2,
-         "id_iterations": 4, "curvature_all": False}
+         "id_iterations": 4, "curvature_all": False, "plant_index": 5}
 """--quick: what fits a 2-core CPU in a few minutes (fewer moves, a 3 s settle, one planner restart;
-two identification starts, one per half of T_extrude's range, so that the report sees both)."""
+two identification starts, one per half of T_extrude's range, so that the report sees both) on a
+training plant whose feedforward line sags (plant 5: h 126 W/(m^2 K), melt viscosity 2216 Pa s)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -50,7 +51,7 @@ class PlanRunConfig:
     curve_points: str | None = None  # a CSV file of (x, z) points in metres instead of a built-in curve
     rig: str = "sim"  # sim (simulated rig, camera frames), env (the env's printer), gcode (a real arm)
     plant: str = "train"  # simulated rigs: task (its default plant), train (a training plant), heldout
-    plant_index: int = 0  # which plant of the train sample (seed 0) or of the held-out set
+    plant_index: int | None = None  # which plant of the train sample (seed 0) or of the held-out set (default 0; --quick on a train plant: 5)
     prints: int = 3  # prints in all (print 1 is the feedforward one)
     n_steps: int | None = None  # moves per print (default: the task's; --quick: 6)
     settle_s: float | None = None  # cooling time after the last move, s (default: the env's; --quick: 3)
@@ -80,7 +81,7 @@ class PlanRunConfig:
             raise ValueError(f"--plant must be task, train or heldout, got {self.plant!r}")
         if self.rig == "gcode" and (self.port is None or self.camera is None):
             raise ValueError("--rig gcode needs --port and --camera")
-        if self.prints < 1 or self.plant_index < 0:
+        if self.prints < 1 or (self.plant_index is not None and self.plant_index < 0):
             raise ValueError("need --prints >= 1 and --plant-index >= 0")
         for name in ("n_steps", "restarts", "iterations", "screen", "starts", "id_iterations"):
             v = getattr(self, name)
@@ -106,11 +107,12 @@ def hidden_plant(a: PlanRunConfig, task) -> tuple[dict, dict]:
     machine settings of that plant, which are)."""
     if a.plant == "task":
         return {"h_conv": float(task.h_conv)}, {}
+    i = a.plant_index if a.plant_index is not None else (a.setting("plant_index") if a.plant == "train" else None) or 0
     if a.plant == "heldout":
-        vals = plants.heldout_plants(max(12, a.plant_index + 1))[a.plant_index]
+        vals = plants.heldout_plants(max(12, i + 1))[i]
     else:
-        v = jax.device_get(plants.sample(jax.random.PRNGKey(0), a.plant_index + 1, "train"))
-        vals = {k: float(x[a.plant_index]) for k, x in v.items()}
+        v = jax.device_get(plants.sample(jax.random.PRNGKey(0), i + 1, "train"))
+        vals = {k: float(x[i]) for k, x in v.items()}
     machine = {k: v for k, v in vals.items() if k in MACHINE and k != "ve"}
     return {k: v for k, v in vals.items() if k not in MACHINE}, machine
 
