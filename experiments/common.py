@@ -185,7 +185,7 @@ def run(cfg: ExperimentConfig) -> dict:
     # one program per part, episodes in a host loop: progress lines without a host callback in the
     # programs, so the persistent compilation cache serves them on the next run
     init_p = jax.jit(jax.vmap(lambda k: init_fn(k, cfg.hyper, params))).lower(keys).compile()
-    ts_shape = jax.eval_shape(jax.vmap(lambda k: init_fn(k, cfg.hyper, params)), keys)
+    ts_shape = init_p.out_info  # the train state's shapes, without tracing init again
     episode_p = jax.jit(jax.vmap(lambda ts: episode_fn(ts, cfg.hyper, params)), donate_argnums=0).lower(
         ts_shape).compile()
     eval_p = jax.jit(jax.vmap(evaluate)).lower(ts_shape).compile()

@@ -94,3 +94,18 @@ def test_sim_rig_holds_the_tip_for_its_release_delay():
     assert np.linalg.norm(tips[0.0] - end) > np.linalg.norm(tips[0.8] - end), tips
     with pytest.raises(ValueError, match="release_s"):
         SimRig(cfg, pla, release_s=-1.0)
+
+
+def test_replay_ends_on_the_env_strand(episodes):
+    """`report.video.trace_print` replays the same substeps as `PrintEnv.step` (moves at their own
+    count, the dwell, the settle): its last frame is the env's settled strand and its clock runs
+    through the dwell."""
+    from fp_jax.report import video
+
+    e, p0, (_, s3) = episodes
+    times, nodes, radius, mask, nozzle = video.trace_print(e, p0, p0.feedforward)  # released at once
+    np.testing.assert_allclose(nodes[-1], np.asarray(s3.info["nodes"])[0], atol=1e-6)
+    np.testing.assert_array_equal(mask[-1], np.asarray(s3.info["mask"])[0])
+    np.testing.assert_allclose(times[-1], float(s3.strand.time[0]), rtol=1e-4)
+    assert times[-1] > 0.3 + e.settle_s
+    assert np.all(np.diff(times) > 0)

@@ -34,27 +34,22 @@ def _replay(env, params, actions):
     fil = params.sim
     strand = sim.init(fil, params.pla, params.points[0])
 
+    def rows(part):
+        sched, count, _ = part
+        return sched, jnp.arange(sched.dt.shape[0]) < count
+
     def move(nozzle, t_action):
         a, _ = rollout.clip_action(env, params, nozzle, t_action[0], t_action[1])
-        if env.substep_loop == "fixed":
-            sched = sim.move_schedule(fil, nozzle, a)
-            on = jnp.ones(fil.cfg.substeps, bool)
-        else:
-            sched, k = sim.own_move_schedule(fil, nozzle, a)
-            on = jnp.arange(fil.cfg.substeps) < k
-        end = sched.points[-1]
-        if env.dwell_substeps:
-            wait = jnp.asarray(env.dwell_s, jnp.float32)[t_action[0]]
-            sched = sim.concat(sched, sim.dwell_schedule(fil, end, wait, env.dwell_substeps))
-            on = jnp.concatenate([on, jnp.broadcast_to(wait > 0, (env.dwell_substeps,))])
-        return end, (sched, on)
+        parts = [rows(p) for p in env.move_parts(params, nozzle, a, t_action[0])]
+        sched = sim.concat(*[s for s, _ in parts])
+        return parts[0][0].points[-1], (sched, jnp.concatenate([on for _, on in parts]))
 
     actions = jnp.asarray(actions, jnp.float32)
     end, (moves, on) = jax.lax.scan(move, strand.nozzle, (jnp.arange(env.n_steps), actions))
     flat = lambda x: x.reshape((-1,) + x.shape[2:])  # noqa: E731
-    settle = sim.settle_schedule(fil, end, env.settle_s, env.settle_substeps, release_s=params.release_s)
+    settle, settle_on = rows(env.settle_part(params, end))
     sched = sim.concat(jax.tree_util.tree_map(flat, moves), settle)
-    active = jnp.concatenate([flat(on), jnp.ones(env.settle_substeps, bool)])
+    active = jnp.concatenate([flat(on), settle_on])
     _, geo = sim.run_schedule(fil, params.pla, strand, sched, lambda s: _geometry(fil, s), active=active,
                               dt_max=max(env.dt_max, env.settle_dt_max))
     return geo, sched.dt, active

@@ -251,11 +251,9 @@ class PrintEnv:
             strand = self._physics_while(params, state.strand, a, state.t, last)
         else:
             strand = self._move(params, state.strand, a)
-            if self.dwell_substeps:
-                wait = jnp.asarray(self.dwell_s, jnp.float32)[state.t]
-                strand = jax.lax.cond(
-                    wait > 0, lambda s: sim.run_schedule(params.sim, params.pla, s, sim.dwell_schedule(
-                        params.sim, s.nozzle, wait, self.dwell_substeps))[0], lambda s: s, strand)
+            for sched, count, _ in self.move_parts(params, state.strand.nozzle, a, state.t)[1:]:  # the dwell
+                strand = jax.lax.cond(count > 0, lambda s: sim.run_schedule(params.sim, params.pla, s, sched)[0],
+                                      lambda s: s, strand)
             strand = self._settle(params, strand, last)
         return self.finish_step(state, strand, clipped, a)
 
@@ -264,17 +262,33 @@ class PrintEnv:
         settle, as one `sim.run_parts` loop: one compiled substep for all three, and a batch of
         envs pays for each part only where some env runs it (a `lax.cond` under `vmap` runs both
         branches at every move)."""
-        move, k = sim.own_move_schedule(params.sim, strand.nozzle, a)
-        end = move.points[-1]  # where the move leaves the nozzle (rows past k sit at the target)
+        parts = self.move_parts(params, strand.nozzle, a, t)
+        parts.append(self.settle_part(params, parts[0][0].points[-1], last))
+        return sim.run_parts(params.sim, params.pla, strand, parts)
+
+    def move_parts(self, params: EnvParams, nozzle, a, t) -> list:
+        """The substep parts of move t from `nozzle` (m) to the clipped command `a`, as
+        `sim.run_parts` takes them: [(schedule, substeps that run, dt_max s or None)]. The move
+        runs at its own substep count (at the full budget when substep_loop is "fixed"; rows past
+        the count sit at the target, so schedule.points[-1] is where the move leaves the nozzle),
+        then its dwell where dwell_s[t] > 0. Shared by `step` and the replay of a whole print
+        (`fp_jax.report.video`)."""
+        if self.substep_loop == "fixed":
+            move, k = sim.move_schedule(params.sim, nozzle, a), params.sim.cfg.substeps
+        else:
+            move, k = sim.own_move_schedule(params.sim, nozzle, a)
         parts = [(move, k, None)]
         if self.dwell_substeps:
             wait = jnp.asarray(self.dwell_s, jnp.float32)[t]
-            parts.append((sim.dwell_schedule(params.sim, end, wait, self.dwell_substeps),
+            parts.append((sim.dwell_schedule(params.sim, move.points[-1], wait, self.dwell_substeps),
                           jnp.where(wait > 0, self.dwell_substeps, 0), None))
-        parts.append((sim.settle_schedule(params.sim, end, self.settle_s, self.settle_substeps,
-                                          release_s=params.release_s),
-                      jnp.where(last, self.settle_substeps, 0), self.settle_dt_max))
-        return sim.run_parts(params.sim, params.pla, strand, parts)
+        return parts
+
+    def settle_part(self, params: EnvParams, end, run=True) -> tuple:
+        """The settle after the last move with the nozzle at `end` (m): (schedule, substeps that
+        run: `settle_substeps` where `run`, else 0, settle_dt_max s)."""
+        return (sim.settle_schedule(params.sim, end, self.settle_s, self.settle_substeps, release_s=params.release_s),
+                jnp.where(run, self.settle_substeps, 0), self.settle_dt_max)
 
     def _move(self, params: EnvParams, strand, a):
         """One move ("scan" and "fixed"): at its own substep count (`sim.move`), or at the budget."""
@@ -290,8 +304,7 @@ class PrintEnv:
     def _settle(self, params: EnvParams, strand, last):
         """The settle after the last move ("scan" and "fixed"), in `settle_substeps`, under a
         `lax.cond` (reverse-differentiable; under `vmap` it runs at every move)."""
-        sched = sim.settle_schedule(params.sim, strand.nozzle, self.settle_s, self.settle_substeps,
-                                    release_s=params.release_s)
+        sched = self.settle_part(params, strand.nozzle)[0]
         return jax.lax.cond(last, lambda s: sim.run_schedule(params.sim, params.pla, s, sched,
                                                              dt_max=self.settle_dt_max)[0], lambda s: s, strand)
 
