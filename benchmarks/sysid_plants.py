@@ -134,6 +134,28 @@ def timed_rendered(a: SysIdBenchConfig, argv):
     print(f"[sysid] wrote {path}")
 
 
+def truth_costs(model, cfg: sysid.SysIdConfig, nominal, hidden_plas, recs, traces):
+    """(P, 2) cost (0.5 sum r^2, px^2, the fit's measure) of the model at each hidden plant's
+    true values: [:, 0] every ranged parameter true, [:, 1] the fitted ones true and the rest at
+    the nominal values the fit held them at. Above the fit's cost by more than noise in column 0:
+    the model print itself differs from the rig's print (a bias no curvature can report); in
+    column 1 only: the held parameters move the fit."""
+    names = sysid.REPORT_NAMES
+    residuals = sysid.make_residuals(model, cfg, names)
+    u_true = jax.vmap(lambda pla: sysid.to_unit(names, pla))(hidden_plas)
+    u_nom = sysid.to_unit(names, nominal.pla)
+    fitted = jnp.array([n in cfg.names for n in names])
+    u_held = jnp.where(fitted[None], u_true, u_nom[None])
+
+    def cost(u, actions, states, trace):
+        r = residuals(nominal, u, nominal.pla, actions, states, trace)
+        return 0.5 * jnp.sum(r**2)
+
+    both = jax.vmap(jax.vmap(cost, in_axes=(0, None, None, None)), in_axes=(0, 0, 0, 0))
+    return jax.device_get(jax.jit(both)(jnp.stack([u_true, u_held], 1), jnp.asarray(recs.actions)[:, None],
+                                        jnp.asarray(recs.states)[:, None], traces))
+
+
 def main(argv=None):
     a = parse(SysIdBenchConfig(), argv, __doc__.splitlines()[0])
     enable_compilation_cache()
@@ -160,13 +182,24 @@ def main(argv=None):
     fits = jax.device_get(ident(nominal, nominal.pla, jnp.asarray(recs.actions)[:, None],
                                 jnp.asarray(recs.states)[:, None], keys, traces))
     t_id = time.time() - t0
+    # the jacobian over every ranged parameter at each fit: what the unfitted ones, held at their
+    # nominal values, do to the fitted ones (the report's std_held)
+    fitted = jax.vmap(lambda u: sysid.with_unit(cfg.names, nominal.pla, u))(jnp.asarray(fits.u))
+    t0 = time.time()
+    jacs = jax.device_get(jax.jit(jax.vmap(sysid.make_jacobian(model, cfg), in_axes=(None, 0, 0, 0, 0, None)))(
+        nominal, fitted, jnp.asarray(recs.actions)[:, None], jnp.asarray(recs.states)[:, None], traces,
+        jnp.asarray(sysid.consider_steps(cfg, nominal.pla))))
+    t_jac = time.time() - t0
+    c_truth = truth_costs(model, cfg, nominal, stacked, recs, traces)
     rows, hits, claimed = [], {n: 0 for n in cfg.names}, {n: 0 for n in cfg.names}
     for i, h in enumerate(hidden):
         fit = jax.tree_util.tree_map(lambda x: x[i], fits)
-        rep = sysid.curvature(cfg.names, fit, cfg=cfg)["fitted"]
+        pla_i = jax.tree_util.tree_map(lambda x: x[i], fitted)
+        rep = sysid.curvature(cfg.names, fit, jacs[i], cfg=cfg, pla=pla_i)["fitted"]
         row = {"plant": h, "describe": plants.describe(h), "ff_dev_mean_mm": 1e3 * float(recs.dev_mean_m[i]),
                "ff_dev_max_mm": 1e3 * float(recs.dev_max_m[i]), "ff_diverged": bool(recs.diverged[i]),
-               "rms_px": float(fit.rms_px), "fitted": rep}
+               "rms_px": float(fit.rms_px), "cost": float(fit.cost), "cost_at_truth": float(c_truth[i, 0]),
+               "cost_at_truth_held_nominal": float(c_truth[i, 1]), "fitted": rep}
         for n, v in rep.items():
             v["true"] = h[n]
             v["error_rel"] = v["value"] / h[n] - 1.0
@@ -174,16 +207,19 @@ def main(argv=None):
             claimed[n] += v["identified"]
             hits[n] += v["identified"] and v["within_tolerance"]
         rows.append(row)
-        print(f"[sysid] {row['describe']}: ff {row['ff_dev_mean_mm']:.2f} / {row['ff_dev_max_mm']:.2f} mm; "
+        print(f"[sysid] {row['describe']}: ff {row['ff_dev_mean_mm']:.2f} / {row['ff_dev_max_mm']:.2f} mm; cost "
+              f"{row['cost']:.3g} px^2 at the fit, {row['cost_at_truth']:.3g} at the truth, "
+              f"{row['cost_at_truth_held_nominal']:.3g} at the truth with the held ones nominal; "
               + ", ".join(
-            f"{n} {v['value']:.4g} ({100 * v['error_rel']:+.1f} %, +- {100 * v['rel_std']:.1f} %"
+            f"{n} {v['value']:.4g} ({100 * v['error_rel']:+.1f} %, +- {100 * v['rel_std']:.1f} %, held "
+            f"{100 * v['std_held'] / abs(v['value']):.1f} %"
             f"{', pinned' if v['identified'] else ''})" for n, v in rep.items()), flush=True)
     n = len(hidden)
     summary = {
         "command": command("benchmarks.sysid_plants", argv), "config": dataclasses.asdict(a),
         "task": task.name, "n_steps": env.n_steps, "settle_s": env.settle_s, "sysid": dataclasses.asdict(cfg),
         "machine": machine(),
-        "print_s": t_print, "identify_s": t_id, "plants": rows,
+        "print_s": t_print, "identify_s": t_id, "jacobian_s": t_jac, "plants": rows,
         "summary": {name: {"identified": claimed[name], "identified_and_within": hits[name], "of": n,
                            "within_all": sum(abs(r["fitted"][name]["error_rel"]) <= a.tolerance for r in rows)}
                     for name in cfg.names},
@@ -195,7 +231,8 @@ def main(argv=None):
     for name, s in summary["summary"].items():
         print(f"[sysid] {name}: pinned down on {s['identified']} of {n}, of those within {100 * a.tolerance:g} %: "
               f"{s['identified_and_within']}; within {100 * a.tolerance:g} % overall: {s['within_all']} of {n}")
-    print(f"[sysid] prints {t_print:.0f} s, identification {t_id:.0f} s (incl. compile); wrote {path}")
+    print(f"[sysid] prints {t_print:.0f} s, identification {t_id:.0f} s, jacobian {t_jac:.0f} s (incl. compile); "
+          f"wrote {path}")
 
 
 if __name__ == "__main__":

@@ -170,12 +170,15 @@ def run(cfg: ExperimentConfig) -> dict:
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
 
     def evaluate(ts):
-        """The noise-free learned and feedforward prints as one batch of two (one compiled print
-        for both)."""
-        learned, ff = train.greedy_policy(env, ts.ddpg), rollout.feedforward_policy(env)
-        evals = jax.vmap(lambda g: noise_free(env, params, lambda s: jnp.where(g, learned(s), ff(s))))(
-            jnp.array([True, False]))
-        return jax.tree_util.tree_map(lambda x: x[0], evals), jax.tree_util.tree_map(lambda x: x[1], evals)
+        """The seeds' noise-free learned prints and the noise-free feedforward print as one flat
+        batch of seeds + 1 (one compiled print for all; one vmap level traces the substep's loop
+        once)."""
+        d = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x[:1]]), ts.ddpg)
+        learned = jnp.arange(cfg.seeds + 1) < cfg.seeds
+        ff = rollout.feedforward_policy(env)
+        evals = jax.vmap(lambda d, g: noise_free(env, params, lambda s: jnp.where(
+            g, train.greedy_policy(env, d)(s), ff(s))))(d, learned)
+        return jax.tree_util.tree_map(lambda x: x[:-1], evals), jax.tree_util.tree_map(lambda x: x[-1], evals)
 
     sc = env.sim_config
     print(f"[{name}] {cfg.seeds} seeds x {cfg.episodes} episodes x {env.n_steps} moves, ve {1e3 * env.ve:g} mm/s, "
@@ -188,7 +191,7 @@ def run(cfg: ExperimentConfig) -> dict:
     ts_shape = init_p.out_info  # the train state's shapes, without tracing init again
     episode_p = jax.jit(jax.vmap(lambda ts: episode_fn(ts, cfg.hyper, params)), donate_argnums=0).lower(
         ts_shape).compile()
-    eval_p = jax.jit(jax.vmap(evaluate)).lower(ts_shape).compile()
+    eval_p = jax.jit(evaluate).lower(ts_shape).compile()
     t_compile = time.time() - t0
     print(f"[{name}] compiled in {t_compile:.0f} s; training", flush=True)
     progress.start()
@@ -200,7 +203,7 @@ def run(cfg: ExperimentConfig) -> dict:
     metrics = jax.tree_util.tree_map(lambda *x: jnp.stack(x, 1), *per_episode)  # (seeds, episodes, ...)
     (g_corr, g_dev, g_div), ff_eval = eval_p(ts)
     policies = ts.ddpg
-    ff_corr, ff_dev, ff_div = jax.tree_util.tree_map(lambda x: x[0], ff_eval)  # the same print for every seed
+    ff_corr, ff_dev, ff_div = ff_eval
     metrics, g_corr, g_dev, g_div, ff_corr, ff_dev, ff_div = jax.device_get(
         (metrics, g_corr, g_dev, g_div, ff_corr, ff_dev, ff_div))
     wall = time.time() - t0

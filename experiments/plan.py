@@ -37,7 +37,7 @@ from fp_jax.task import curves
 from fp_jax.task.tasks import TASKS, get_task
 
 QUICK = {"n_steps": 6, "settle_s": 3.0, "restarts": 1, "iterations": 8, "screen": 4, "starts": 2,
-         "id_iterations": 4, "curvature_all": False, "plant_index": 5}
+         "id_iterations": 4, "plant_index": 5}
 """--quick: what fits a 2-core CPU in a few minutes (fewer moves, a 3 s settle, one planner restart;
 two identification starts, one per half of T_extrude's range, so that the report sees both) on a
 training plant whose feedforward line sags (plant 5: h 126 W/(m^2 K), melt viscosity 2216 Pa s)."""
@@ -60,7 +60,7 @@ class PlanRunConfig:
     screen: int | None = None  # identification screen (default 12; --quick: 4)
     starts: int | None = None  # identification starts (default 3; --quick: 2)
     id_iterations: int | None = None  # identification fan rounds at most (default 8; --quick: 4)
-    curvature_all: bool | None = None  # report the identifiability of every ranged parameter (--quick: off)
+    curvature_all: bool | None = None  # the jacobian over every ranged parameter: its identifiability and what the unfitted ones do to the fit (default on)
     quick: bool = False  # a run that fits a 2-core CPU in a few minutes
     seed: int = 0  # PRNG seed of the method
     port: str | None = None  # gcode rig: serial port

@@ -154,6 +154,32 @@ def test_experiment_entry_point_runs_the_method_with_the_noise_free_comparison(t
     assert m["feedforward_noise_free"]["dev_mean_mm"] > 0
 
 
+def test_experiment_entry_point_trains_ddpg_and_compares_noise_free_prints(tiny, tmp_path, capsys):
+    """The quick start's path (`--method ddpg`, the default): 2 seeds trained in one program, then
+    the seeds' noise-free learned prints and the feedforward print in one batch; the batch's
+    feedforward row is the feedforward print run on its own."""
+    from experiments import common
+    from fp_jax.task import rollout
+
+    _, csv, _ = tiny
+    argv = ["--curve-points", str(csv), "--episodes", "2", "--n-steps", "3", "--seeds", "2", "--no-video",
+            "--out", str(tmp_path / "exp")]
+    common.main("straight_line", argv=argv)
+    out = capsys.readouterr().out
+    assert "noise-free, settled shape: feedforward" in out and "learned policy" in out
+    m = json.loads((tmp_path / "exp" / "metrics.json").read_text())
+    learned, ff = m["learned_policy_noise_free"], m["feedforward_noise_free"]
+    assert np.asarray(learned["dev_mean_mm"]).shape == (2,) and np.all(np.isfinite(learned["dev_mean_mm"]))
+    assert np.asarray(m["episode_reward_mean"]).shape == (2, 2)
+    cfg = common.ExperimentConfig(task="straight_line", curve_points=str(csv), n_steps=3)
+    _, env, params = common.build(cfg.check())
+    s, tr = jax.jit(lambda p: rollout.rollout(env, p, rollout.feedforward_policy(env)))(params)
+    dev_mean, dev_max = rollout.settled_deviation(env, s)
+    np.testing.assert_allclose(ff["dev_mean_mm"], 1e3 * float(dev_mean), rtol=1e-4)
+    np.testing.assert_allclose(ff["reward_mean"], float(np.mean(tr.corr)), rtol=1e-4)
+    assert (tmp_path / "exp" / "policy").is_dir() and (tmp_path / "exp" / "reward_curve.png").is_file()
+
+
 def test_runs_over_other_tasks_merge_into_one_results_file(result, tiny, tmp_path):
     cfg, _, d = tiny
     f = str(d / "eval" / "results.json")

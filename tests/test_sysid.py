@@ -211,6 +211,67 @@ def test_curvature_says_which_parameter_the_data_pins_down():
     assert rep["fitted"]["viscosity_extrude"]["identified"]
 
 
+def test_secant_jacobian_spans_the_clipped_range():
+    """Secants over u +- steps clipped to the box: the slope of u0^2 from 0.6 to 1.0 (u0 = 0.9,
+    step 0.3) is 1.6, not the local 1.8; a parameter with no span has slope 0."""
+    f = jax.vmap(lambda x: jnp.stack([x[0] ** 2, jnp.sin(40.0 * x[1]), x[2]]))
+    u = jnp.array([0.9, 0.5, 0.3])
+    pts, span = sysid_search.secant_stencil(u, jnp.array([0.3, 0.25, 0.0]))
+    np.testing.assert_allclose(np.asarray(span), [0.4, 0.5, 0.0], atol=1e-6)
+    assert float(jnp.min(pts)) >= 0.0 and float(jnp.max(pts)) <= 1.0
+    jac = np.asarray(sysid_search.secant_jacobian(f(pts), span))
+    np.testing.assert_allclose(jac[0], [1.6, 0.0, 0.0], atol=1e-5)
+    np.testing.assert_allclose(jac[1, 1], (math.sin(30.0) - math.sin(10.0)) / 0.5, rtol=1e-4)
+    np.testing.assert_allclose(jac[:, 2], 0.0)
+    # the report's steps: the fit's own difference in the fitted parameters, the spread in the rest
+    steps = dict(zip(sysid.REPORT_NAMES, sysid.consider_steps(CFG, sim.PLA())))
+    held = [n for n in sysid.REPORT_NAMES if n not in CFG.names]
+    assert held and all(steps[n] == np.float32(CFG.fd_step) for n in CFG.names)
+    np.testing.assert_allclose([steps[n] for n in held], sysid.nuisance_spread_u(held, sim.PLA()), rtol=1e-6)
+
+
+def test_report_counts_what_the_held_parameters_do_to_the_fit():
+    """Residuals r = J_f u_f + J_n u_n - y, linear, with h_conv fitted and the air temperature held
+    at its nominal value while the plant's differs: refitting (exactly, with the range prior) at a
+    shifted air temperature moves the fit by A du_n, the consider term's prediction. A sag that
+    depends on h_conv and t_air together makes h_conv identified when t_air is taken as known, and
+    not identified once the report counts t_air's range (std_held, held_by['t_air']); a held
+    parameter the residuals do not see adds nothing."""
+    names, all_names = ("h_conv", "t_extrude"), ("h_conv", "t_extrude", "t_air", "glass_transition")
+    rng = np.random.default_rng(0)
+    j_f = np.zeros((40, 2))
+    j_f[:20, 0], j_f[20:, 1] = 300.0, 200.0
+    j_n = np.zeros((40, 2))
+    j_n[:20, 0] = -150.0 + 10.0 * rng.standard_normal(20)  # t_air acts (about) against h_conv
+    jac_all = np.concatenate([j_f, j_n], 1)
+    pla = sim.PLA(t_air=25.0)  # held at 25 deg C; glass_transition at its nominal value
+    fit = sysid.Fit(u=jnp.array([0.5, 0.5]), cost=jnp.float32(1.0), rms_px=jnp.float32(0.25),
+                    start_u=jnp.full((1, 2), 0.5), start_cost=jnp.ones(1), history=jnp.zeros((1, 1)),
+                    screen_u=jnp.zeros((1, 2)), screen_cost=jnp.zeros(1), jac=jnp.asarray(j_f, jnp.float32),
+                    grad=jnp.zeros(2), predicted=jnp.float32(0.0), converged=jnp.bool_(True), rounds=jnp.int32(1),
+                    evals_u=jnp.full((1, 2), 0.5), evals_cost=jnp.ones(1))
+    known = sysid.curvature(names, fit, cfg=CFG)
+    assert known["held"] is None and known["fitted"]["h_conv"]["identified"]
+    rep = sysid.curvature(names, fit, jnp.asarray(jac_all, jnp.float32), all_names, cfg=CFG, pla=pla)
+    assert rep["held"] == ["t_air", "glass_transition"]
+    h = rep["fitted"]["h_conv"]
+    assert not h["identified"] and h["std"] > h["std_noise"]
+    np.testing.assert_allclose(h["held_by"]["glass_transition"], 0.0, atol=1e-9)
+    np.testing.assert_allclose(h["std_held"], h["held_by"]["t_air"], rtol=1e-9)
+    # the refit: minimise |J_f du_f + J_n du_n|^2 / sigma^2 + 12 |du_f|^2 at du_n = (spread, 0)
+    sigma = rep["sigma_px"]
+    spread = float(sysid.nuisance_spread_u(("t_air",), pla)[0])
+    np.testing.assert_allclose(spread, math.sqrt(1 / 12 + (0.5 - (25.0 - 20.0) / 15.0) ** 2), rtol=1e-6)
+    a = np.concatenate([j_f / sigma, math.sqrt(12.0) * np.eye(2)])
+    b = -np.concatenate([j_n[:, 0] * spread / sigma, np.zeros(2)])
+    du = np.linalg.lstsq(a, b, rcond=None)[0]
+    h_value = h["value"]
+    np.testing.assert_allclose(h["std_held"], abs(du[0]) * math.log(350 / 40) * h_value, rtol=1e-6)
+    assert abs(du[1]) < 1e-9 and rep["fitted"]["t_extrude"]["identified"]
+    with pytest.raises(ValueError, match="pla"):
+        sysid.curvature(names, fit, jnp.asarray(jac_all, jnp.float32), all_names, cfg=CFG)
+
+
 @pytest.fixture(scope="module")
 def rendered():
     """An env print of a known plant (the camera states) and the identification from the

@@ -85,11 +85,13 @@ def _stack(records):
 
 
 def run_plan(case: Case, printer: Printer, n_prints: int, key, cfg: PlanMethodConfig = PlanMethodConfig(),
-             log: Callable[[str], object] = lambda s: None, curvature_all: bool = False):
+             log: Callable[[str], object] = lambda s: None, curvature_all: bool = True):
     """The method with its workings: (prints, steps), steps one dict per identification and plan
     (the fit in normalised and physical units, its curvature report, the plan's model loss and
-    settled deviation, wall times). `curvature_all` adds the identifiability of every parameter
-    with a range (one more vmapped batch of model prints per identification)."""
+    settled deviation, wall times). `curvature_all` (one more vmapped batch of model prints per
+    identification: the jacobian over every ranged parameter) adds the identifiability of each and
+    what those held at their nominal values do to the fitted ones (`sysid.curvature`); without it
+    the report assumes they are right."""
     if n_prints < 1:
         raise ValueError(f"n_prints must be >= 1, got {n_prints}")
     env, nominal = case.env, case.nominal
@@ -111,7 +113,8 @@ def run_plan(case: Case, printer: Printer, n_prints: int, key, cfg: PlanMethodCo
             pla_hat = sysid.fitted_plant(names, nominal.pla, fit)
             jac_all = None
             if curvature_all:
-                jac_all = jax.device_get(progs.jacobian(nominal, pla_hat, actions, states, traces))
+                jac_all = jax.device_get(progs.jacobian(nominal, pla_hat, actions, states, traces,
+                                                        jnp.asarray(sysid.consider_steps(cfg.sysid, nominal.pla))))
             report = sysid.curvature(names, fit, jac_all, cfg=cfg.sysid, pla=pla_hat)
             t_id = time.time() - t0
             t0 = time.time()
@@ -127,8 +130,10 @@ def run_plan(case: Case, printer: Printer, n_prints: int, key, cfg: PlanMethodCo
                 "plan_dev_max_m": float(search.shape.dev_max_m), "plan_losses": np.asarray(search.losses).tolist(),
                 "identify_s": t_id, "plan_s": t_plan,
             })
-            vals = ", ".join(f"{n} {v['value']:.4g} +- {v['std']:.2g}{'' if v['identified'] else ' (not pinned down)'}"
-                             for n, v in report["fitted"].items())
+            vals = ", ".join(f"{n} {v['value']:.4g} +- {v['std']:.2g}"
+                             + (f" ({v['std_held']:.2g} of it from {max(v['held_by'], key=v['held_by'].get)} "
+                                f"and the other held parameters)" if v.get("held_by") else "")
+                             + ("" if v["identified"] else " (not pinned down)") for n, v in report["fitted"].items())
             log(f"identified from {len(usable)} print(s) ({t_id:.0f} s): {vals}; residual {float(fit.rms_px):.2f} px")
             log(f"planned ({t_plan:.0f} s): model loss {float(search.shape.loss):.3g}, settled deviation "
                 f"{1e3 * float(search.shape.dev_mean_m):.2f} / {1e3 * float(search.shape.dev_max_m):.2f} mm (model)")
@@ -139,5 +144,6 @@ def run_plan(case: Case, printer: Printer, n_prints: int, key, cfg: PlanMethodCo
 
 
 def plan(case: Case, printer: Printer, n_prints: int, key) -> list:
-    """The method `plan` (the protocol of `fp_jax.learn.methods`) with the default settings."""
-    return run_plan(case, printer, n_prints, key)[0]
+    """The method `plan` (the protocol of `fp_jax.learn.methods`) with the default settings (the
+    prints only: no identifiability report)."""
+    return run_plan(case, printer, n_prints, key, curvature_all=False)[0]

@@ -42,9 +42,16 @@ with the jacobian over all ranged parameters, of each of them, and the eigen-dir
 the fit's RMS residual, floored at `sigma_px` (the camera path's per-row scatter). The reported
 1-sigma also holds the optimisation error: the remaining Gauss-Newton step, and how far the
 evaluated points within noise of the best cost reach (a valley flatter than its curvature at the
-fit). A parameter counts as identified when the fit has converged in it (remaining step within
-its noise-limited 1-sigma) and its 1-sigma is at most `resolution` of its value (log ranges) or of
-its range width (linear ranges).
+fit). With the jacobian over every ranged parameter (`make_jacobian` with `consider_steps`: local
+differences in the fitted parameters, secants over their plausible spread in the others), the
+1-sigma also holds what the parameters that were not fitted do to the fit over their ranges while
+they are held at assumed values (a consider analysis, `consider_error`): the cooling sees
+h (T - T_air), so a room warmer than the held air temperature reads as a smaller h_conv. Secants,
+because the model print is not smooth at the 1 % scale: on a held-out plant of the leaning line a
+local derivative of the air temperature moved h_conv by 0.3 % per plausible spread, the secant
+over that spread by 3 % (benchmarks/README.md). A parameter counts as identified when
+the fit has converged in it (remaining step within its noise-limited 1-sigma) and its 1-sigma is
+at most `resolution` of its value (log ranges) or of its range width (linear ranges).
 """
 
 from __future__ import annotations
@@ -309,17 +316,33 @@ def make_identify(model: model_print.Model, cfg: SysIdConfig):
 
 
 def make_jacobian(model: model_print.Model, cfg: SysIdConfig, names=REPORT_NAMES):
-    """`jacobian(params, pla, actions, states, traces=None) -> (R, len(names))`: the residual
-    jacobian in the normalised coordinates of `names` at the plant `pla`, for `curvature`."""
+    """`jacobian(params, pla, actions, states, traces=None, steps=None) -> (R, len(names))`: the
+    residual jacobian in the normalised coordinates of `names` at the plant `pla`, for
+    `curvature`: central differences of cfg.fd_step, or with `steps` (len(names),) normalised
+    secants over u +- steps clipped to the range ([0, 1]; `consider_steps`)."""
     residuals = make_residuals(model, cfg, names)
 
-    def jacobian(params, pla, actions, states, traces=None):
+    def jacobian(params, pla, actions, states, traces=None, steps=None):
         u = to_unit(names, pla)
-        res = jax.vmap(lambda x: residuals(params, x, pla, actions, states, traces))(
-            sysid_search.stencil(u, cfg.fd_step))
-        return sysid_search.central_jacobian(res, cfg.fd_step)
+        run = jax.vmap(lambda x: residuals(params, x, pla, actions, states, traces))
+        if steps is None:
+            return sysid_search.central_jacobian(run(sysid_search.stencil(u, cfg.fd_step)), cfg.fd_step)
+        pts, span = sysid_search.secant_stencil(u, steps)
+        return sysid_search.secant_jacobian(run(pts), span)
 
     return jacobian
+
+
+def consider_steps(cfg: SysIdConfig, pla, names=REPORT_NAMES) -> np.ndarray:
+    """(len(names),) normalised steps of `make_jacobian` for `curvature`: cfg.fd_step for the
+    fitted parameters (the fit's local curvature), and for the held ones their spread over the
+    range (`nuisance_spread_u` at `pla`): a secant over where the parameter may plausibly be,
+    since the model print is not smooth at the 1 % scale (a segment emitted a substep earlier, a
+    pixel row) and a local derivative of a held parameter misses most of what it does over its
+    range."""
+    held = [n for n in names if n not in cfg.names]
+    spread = dict(zip(held, nuisance_spread_u(held, pla))) if held else {}
+    return np.array([spread.get(n, cfg.fd_step) for n in names], np.float32)
 
 
 PRIOR_STD_U = 1.0 / math.sqrt(12.0)
@@ -380,26 +403,69 @@ def optimisation_error(fit: Fit, sigma: float, cov) -> tuple[np.ndarray, np.ndar
     return np.abs(step), reach
 
 
+def nuisance_spread_u(names, pla) -> np.ndarray:
+    """(n,) RMS distance in normalised coordinates between a plant drawn uniformly over each
+    parameter's range and the value `pla` holds it at: sqrt(1/12 + (1/2 - u)^2)."""
+    u = np.clip(np.asarray(to_unit(names, pla), np.float64), 0.0, 1.0)
+    return np.sqrt(1.0 / 12.0 + (0.5 - u) ** 2)
+
+
+def consider_error(jac_fit, jac_nuisance, sigma: float, spread_u, prior_std=PRIOR_STD_U):
+    """What the parameters held at their assumed values do to the fit (a consider analysis,
+    Schmidt 1966; Tapley, Schutz & Born, Statistical Orbit Determination, Sec. 6.3): to first
+    order a held parameter off by du_n moves the fit by -A du_n, A = H^-1 J_f^T J_n / sigma^2,
+    H = J_f^T J_f / sigma^2 + I / prior_std^2; with du_n of RMS `spread_u` (normalised, e.g.
+    `nuisance_spread_u`), independent: ((P,) 1-sigma of the fit from all of them, (P, n) the
+    share of each held parameter), normalised. A cooling coefficient fitted with the air
+    temperature held is the case in point: the sag sees h (T - T_air), and a warmer room reads as
+    a smaller h."""
+    jf, jn = np.asarray(jac_fit, np.float64), np.asarray(jac_nuisance, np.float64)
+    h = jf.T @ jf / sigma**2 + np.eye(jf.shape[1]) / prior_std**2
+    a = np.linalg.solve(h, jf.T @ jn / sigma**2)
+    share = np.abs(a) * np.asarray(spread_u, np.float64)[None]
+    return np.sqrt(np.sum(share**2, axis=1)), share
+
+
 def curvature(fit_names, fit: Fit, jac_all=None, all_names=REPORT_NAMES, cfg: SysIdConfig = SysIdConfig(),
               pla=None) -> dict:
     """Host-side report of what the data pins down (module docstring): 'sigma_px', 'converged'
     (the fit's predicted decrease within tolerance), 'fitted' (the fitted parameters: value; std =
     the larger of the noise-limited std_noise (marginal, with the range prior) and the reach of
     the plausible points, in quadrature with std_optimisation, the remaining step
-    (`optimisation_error`); rel_std, unit; converged: std_optimisation <= std_noise; identified:
-    converged and std within `resolution`), and with `jac_all` (the jacobian over
+    (`optimisation_error`) and, with `jac_all`, std_held, what the parameters of `all_names` that
+    were not fitted (held at `pla`'s values) do to the fit over their ranges (`consider_error`;
+    per held parameter in 'held_by'); rel_std, unit; converged: std_optimisation <= std_noise;
+    identified: converged and std within `resolution`), and with `jac_all` (the jacobian over
     `all_names` at the fitted plant `pla`) 'all' (what the data could pin down of every ranged
     parameter: marginal noise-limited 1-sigma) and 'eigen' (eigenvalues and unit eigenvectors of the
-    Fisher information in normalised coordinates, stiffest first)."""
+    Fisher information in normalised coordinates, stiffest first). Without `jac_all` the report
+    assumes the unfitted parameters are at their values in the fitted plant ('held': null)."""
     jac = np.asarray(fit.jac, np.float64)
     sigma = max(float(fit.rms_px), cfg.sigma_px)
     stat, cov = _sigma_unit(jac.T @ jac / sigma**2)
     step, reach = optimisation_error(fit, sigma, cov)
     u = np.asarray(fit.u, np.float64)
+    held, held_u, share = None, np.zeros_like(u), None
+    if jac_all is not None and pla is None:
+        raise ValueError("sysid.curvature: jac_all needs pla, the fitted plant it was taken at")
+    if jac_all is not None:
+        all_names = tuple(all_names)
+        held = [n for n in all_names if n not in fit_names]
+        if held:
+            ja = np.asarray(jac_all, np.float64)
+            held_u, share = consider_error(ja[:, [all_names.index(n) for n in fit_names]],
+                                           ja[:, [all_names.index(n) for n in held]], sigma,
+                                           nuisance_spread_u(held, pla))
     out = {"sigma_px": sigma, "rms_px": float(fit.rms_px), "converged": bool(fit.converged),
-           "predicted_decrease_px2": float(fit.predicted),
-           "fitted": _describe(fit_names, u, np.sqrt(np.maximum(stat, reach)**2 + step**2), cfg.resolution, step,
-                               stat, reach)}
+           "predicted_decrease_px2": float(fit.predicted), "held": held,
+           "fitted": _describe(fit_names, u, np.sqrt(np.maximum(stat, reach)**2 + step**2 + held_u**2),
+                               cfg.resolution, step, stat, reach)}
+    if held:
+        for i, n in enumerate(fit_names):
+            value = out["fitted"][n]["value"]
+            out["fitted"][n]["std_held"] = _to_unit_std(plants.RANGES[n], value, held_u[i])[0]
+            out["fitted"][n]["held_by"] = {m: _to_unit_std(plants.RANGES[n], value, share[i, j])[0]
+                                           for j, m in enumerate(held)}
     if jac_all is not None:
         ja = np.asarray(jac_all, np.float64)
         info = ja.T @ ja / sigma**2

@@ -59,6 +59,23 @@ def stencil(u, h):
     return jnp.concatenate([u[None] + eye, u[None] - eye], 0)
 
 
+def secant_stencil(u, steps):
+    """((2P, P) points u + (hi_i - u_i) e_i (rows 0..P-1), then u + (lo_i - u_i) e_i; (P,) spans
+    hi - lo) with hi, lo = u +- steps clipped to the box [0, 1]: `secant_jacobian`'s points."""
+    eye = jnp.eye(u.shape[-1], dtype=u.dtype)
+    hi = jnp.clip(u + jnp.asarray(steps, u.dtype), 0.0, 1.0)
+    lo = jnp.clip(u - jnp.asarray(steps, u.dtype), 0.0, 1.0)
+    return jnp.concatenate([u[None] + eye * (hi - u)[None], u[None] + eye * (lo - u)[None]], 0), hi - lo
+
+
+def secant_jacobian(res, span):
+    """(R, P) secant slopes (r(hi) - r(lo)) / (hi - lo) from the residuals (2P, R) at the
+    `secant_stencil` points (a zero span, a parameter pinned on both sides: slope 0)."""
+    p = res.shape[0] // 2
+    span = jnp.asarray(span, res.dtype)
+    return jnp.where(span > 0, (res[:p] - res[p:]) / jnp.where(span > 0, span, 1.0)[:, None], 0.0).T
+
+
 def central_jacobian(res, h):
     """(R, P) jacobian from the residuals (2P, R) at the `stencil` points."""
     p = res.shape[0] // 2
