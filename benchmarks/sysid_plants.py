@@ -182,6 +182,12 @@ def main(argv=None):
     fits = jax.device_get(ident(nominal, nominal.pla, jnp.asarray(recs.actions)[:, None],
                                 jnp.asarray(recs.states)[:, None], keys, traces))
     t_id = time.time() - t0
+    tag = a.tag or jax.default_backend()
+    path = Path(a.out_dir) / f"sysid_{a.split}_{task.name}_{tag}.json"
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fits_path = path.with_suffix(".fits.npz")  # the fits first: a failure after them loses nothing
+    np.savez(fits_path, **{k: np.asarray(v) for k, v in dataclasses.asdict(fits).items()})
+    print(f"[sysid] identification {t_id:.0f} s (incl. compile); fits in {fits_path}", flush=True)
     # the jacobian over every ranged parameter at each fit: what the unfitted ones, held at their
     # nominal values, do to the fitted ones (the report's std_held)
     fitted = jax.vmap(lambda u: sysid.with_unit(cfg.names, nominal.pla, u))(jnp.asarray(fits.u))
@@ -224,9 +230,6 @@ def main(argv=None):
                            "within_all": sum(abs(r["fitted"][name]["error_rel"]) <= a.tolerance for r in rows)}
                     for name in cfg.names},
     }
-    tag = a.tag or jax.default_backend()
-    path = Path(a.out_dir) / f"sysid_{a.split}_{task.name}_{tag}.json"
-    path.parent.mkdir(parents=True, exist_ok=True)
     path.write_text(json.dumps(summary, indent=1))
     for name, s in summary["summary"].items():
         print(f"[sysid] {name}: pinned down on {s['identified']} of {n}, of those within {100 * a.tolerance:g} %: "

@@ -214,14 +214,16 @@ def test_curvature_says_which_parameter_the_data_pins_down():
 def test_secant_jacobian_spans_the_clipped_range():
     """Secants over u +- steps clipped to the box: the slope of u0^2 from 0.6 to 1.0 (u0 = 0.9,
     step 0.3) is 1.6, not the local 1.8; a parameter with no span has slope 0."""
-    f = jax.vmap(lambda x: jnp.stack([x[0] ** 2, jnp.sin(40.0 * x[1]), x[2]]))
+    f = jax.vmap(lambda x: jnp.stack([x[0] ** 2, jnp.sin(40.0 * x[1]), x[2], x[2] + x[0], 0.0 * x[0]]))  # R = 5, P = 3
     u = jnp.array([0.9, 0.5, 0.3])
     pts, span = sysid_search.secant_stencil(u, jnp.array([0.3, 0.25, 0.0]))
     np.testing.assert_allclose(np.asarray(span), [0.4, 0.5, 0.0], atol=1e-6)
     assert float(jnp.min(pts)) >= 0.0 and float(jnp.max(pts)) <= 1.0
     jac = np.asarray(sysid_search.secant_jacobian(f(pts), span))
+    chex.assert_shape(jac, (5, 3))
     np.testing.assert_allclose(jac[0], [1.6, 0.0, 0.0], atol=1e-5)
     np.testing.assert_allclose(jac[1, 1], (math.sin(30.0) - math.sin(10.0)) / 0.5, rtol=1e-4)
+    np.testing.assert_allclose(jac[3], [1.0, 0.0, 0.0], atol=1e-5)  # u2 has no span: slope 0, not 1
     np.testing.assert_allclose(jac[:, 2], 0.0)
     # the report's steps: the fit's own difference in the fitted parameters, the spread in the rest
     steps = dict(zip(sysid.REPORT_NAMES, sysid.consider_steps(CFG, sim.PLA())))

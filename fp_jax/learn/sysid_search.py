@@ -73,7 +73,8 @@ def secant_jacobian(res, span):
     `secant_stencil` points (a zero span, a parameter pinned on both sides: slope 0)."""
     p = res.shape[0] // 2
     span = jnp.asarray(span, res.dtype)
-    return jnp.where(span > 0, (res[:p] - res[p:]) / jnp.where(span > 0, span, 1.0)[:, None], 0.0).T
+    ok = (span > 0)[:, None]
+    return jnp.where(ok, (res[:p] - res[p:]) / jnp.where(ok, span[:, None], 1.0), 0.0).T
 
 
 def central_jacobian(res, h):
