@@ -95,6 +95,7 @@ def batch_inputs(n: int, b: int):
 def stages(sim, pla, mb, axes, states, db):
     """{name: (jitted fn, args)} for the whole substep, chain.step and each of its stages."""
     lay = chain.layout(sim.mjx_model)
+    method = chain.resolve_method(sim.cfg.tridiag)  # the block solve the substep runs on this backend
     vm = lambda f, *ax: jax.jit(jax.vmap(f, in_axes=(axes, *ax)))  # noqa: E731
 
     def position(m, d):
@@ -107,10 +108,10 @@ def stages(sim, pla, mb, axes, states, db):
         return fwd_acceleration(m, P.fwd_actuation(m, d))
 
     def solve(m, d, efc):
-        return chain.solve(m, d, "pcr", efc)
+        return chain.solve(m, d, method, efc)
 
     def implicit(m, d, ten):
-        return chain.implicit(m, d, "pcr", ten)
+        return chain.implicit(m, d, method, ten)
 
     d_pos, efc, ten = vm(position, 0)(mb, db)
     d_vel = vm(velocity, 0, 0)(mb, d_pos, ten)
@@ -120,7 +121,7 @@ def stages(sim, pla, mb, axes, states, db):
                                                   jnp.bool_(False))))
     return {
         "substep": (substep, (states,)),
-        "chain.step": (vm(chain.step, 0), (mb, db)),
+        "chain.step": (vm(lambda m, d: chain.step(m, d, method), 0), (mb, db)),
         "position": (vm(position, 0), (mb, db)),
         "velocity": (vm(velocity, 0, 0), (mb, d_pos, ten)),
         "acceleration": (vm(acceleration, 0), (mb, d_vel)),

@@ -99,10 +99,23 @@ def ilc_feedforward(cfg: ExperimentConfig, env, params, log=print):
     return params, {k: finite(np.asarray(v, float)) for k, v in m.items()} | {"best_print": best + 1}
 
 
-def noise_free(env, params, policy):
-    """Eq. 12 per step (L,) and the settled deviation (mean, max; m) of a noise-free print."""
-    s, tr = rollout.rollout(env, params, policy)
-    return tr.corr, rollout.settled_deviation(env, s), jnp.any(tr.diverged)
+def noise_free_episodes(env, episode_p, ts, hyper):
+    """The seeds' noise-free learned prints and the noise-free feedforward print, run by the
+    compiled training episode `episode_p(ts, hyper)` with no exploration (sigma 0) and no updates
+    (the env's reset is deterministic, so each is `rollout.rollout` of the greedy policy, resp.
+    the feedforward with the correction scale at 0). Returns per print (Eq. 12 (mean, final),
+    settled deviation (mean, max) m, diverged): (seeds,) arrays, then scalars for the feedforward."""
+    quiet = hyper.replace(sigma=0.0, updates_per_step=0)
+    copy = lambda t: jax.tree_util.tree_map(jnp.copy, t)  # noqa: E731  (the program donates its input)
+
+    def read(m):
+        info = m["final_info"]
+        return (m["corr_mean"], m["corr_final"]), jax.vmap(lambda i: rollout.info_deviation(env, i))(info), m["diverged"]
+
+    learned = read(episode_p(copy(ts), quiet)[1])
+    ff_ts = ts.replace(ddpg=ts.ddpg.replace(action_scale=jnp.zeros_like(ts.ddpg.action_scale)))
+    ff = jax.tree_util.tree_map(lambda x: x[0], read(episode_p(copy(ff_ts), quiet)[1]))
+    return learned, ff
 
 
 def run_prints(cfg: ExperimentConfig) -> dict:
@@ -169,17 +182,6 @@ def run(cfg: ExperimentConfig) -> dict:
     init_fn, episode_fn = train.make_train_parts(tcfg, env)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
 
-    def evaluate(ts):
-        """The seeds' noise-free learned prints and the noise-free feedforward print as one flat
-        batch of seeds + 1 (one compiled print for all; one vmap level traces the substep's loop
-        once)."""
-        d = jax.tree_util.tree_map(lambda x: jnp.concatenate([x, x[:1]]), ts.ddpg)
-        learned = jnp.arange(cfg.seeds + 1) < cfg.seeds
-        ff = rollout.feedforward_policy(env)
-        evals = jax.vmap(lambda d, g: noise_free(env, params, lambda s: jnp.where(
-            g, train.greedy_policy(env, d)(s), ff(s))))(d, learned)
-        return jax.tree_util.tree_map(lambda x: x[:-1], evals), jax.tree_util.tree_map(lambda x: x[-1], evals)
-
     sc = env.sim_config
     print(f"[{name}] {cfg.seeds} seeds x {cfg.episodes} episodes x {env.n_steps} moves, ve {1e3 * env.ve:g} mm/s, "
           f"h {float(params.pla.h_conv):g} W/m2K, N={sc.n_segments} segments, {sc.substeps} substeps/move on "
@@ -189,30 +191,30 @@ def run(cfg: ExperimentConfig) -> dict:
     # programs, so the persistent compilation cache serves them on the next run
     init_p = jax.jit(jax.vmap(lambda k: init_fn(k, cfg.hyper, params))).lower(keys).compile()
     ts_shape = init_p.out_info  # the train state's shapes, without tracing init again
-    episode_p = jax.jit(jax.vmap(lambda ts: episode_fn(ts, cfg.hyper, params)), donate_argnums=0).lower(
-        ts_shape).compile()
-    eval_p = jax.jit(evaluate).lower(ts_shape).compile()
+    # hyper is an argument (rejax-style leaves), so the noise-free prints below run in this same
+    # program with sigma = 0 and no updates: one compiled print for training and evaluation
+    episode_p = jax.jit(jax.vmap(lambda ts, hyper: episode_fn(ts, hyper, params), in_axes=(0, None)),
+                        donate_argnums=0).lower(ts_shape, cfg.hyper).compile()
     t_compile = time.time() - t0
     print(f"[{name}] compiled in {t_compile:.0f} s; training", flush=True)
     progress.start()
     ts, per_episode = init_p(keys), []
     for e in range(cfg.episodes):
-        ts, m = episode_p(ts)
+        ts, m = episode_p(ts, cfg.hyper)
         per_episode.append(m)
         progress(np.full(cfg.seeds, e + 1), *(m[f] for f in FIELDS))
     metrics = jax.tree_util.tree_map(lambda *x: jnp.stack(x, 1), *per_episode)  # (seeds, episodes, ...)
-    (g_corr, g_dev, g_div), ff_eval = eval_p(ts)
+    (g_corr, g_dev, g_div), (ff_corr, ff_dev, ff_div) = noise_free_episodes(env, episode_p, ts, cfg.hyper)
     policies = ts.ddpg
-    ff_corr, ff_dev, ff_div = ff_eval
     metrics, g_corr, g_dev, g_div, ff_corr, ff_dev, ff_div = jax.device_get(
         (metrics, g_corr, g_dev, g_div, ff_corr, ff_dev, ff_div))
     wall = time.time() - t0
     rewards = np.asarray(metrics["corr_mean"])  # (seeds, episodes): the paper's average episode reward
     finals = np.asarray(metrics["corr_final"])
     gain = float(np.median(rewards[:, -1] / rewards[:, 0]) - 1.0)
-    g_mean, g_final = np.asarray(g_corr).mean(-1), np.asarray(g_corr)[:, -1]
+    g_mean, g_final = np.asarray(g_corr[0]), np.asarray(g_corr[1])
     g_dev_mm = 1e3 * np.asarray(g_dev[0])
-    ff_mean, ff_final, ff_dev_mm = float(np.mean(ff_corr)), float(ff_corr[-1]), 1e3 * float(ff_dev[0])
+    ff_mean, ff_final, ff_dev_mm = float(ff_corr[0]), float(ff_corr[1]), 1e3 * float(ff_dev[0])
     info = metrics["final_info"]
     summary = {
         "config": dataclasses.asdict(cfg) | {"task": name},

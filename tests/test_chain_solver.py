@@ -1,6 +1,6 @@
 """The chain solver (cost per step linear in N) equals MJX.
 
-1. `tridiag_solve` (both methods) equals a dense solve on random SPD block-tridiagonal systems,
+1. `tridiag_solve` (both methods; the chain step gives the same substep with either) equals a dense solve on random SPD block-tridiagonal systems,
    and its custom VJP equals autodiff through the dense solve; `blocks` and the compressed
    `Rows` (J x, J^T f, blocks of J^T W J) equal their dense counterparts.
 2. On the real strand (bed contacts pressed in, every connect active): the compressed constraint
@@ -392,6 +392,32 @@ def test_rows_gradient_matches_mjx(runs):
     assert np.all(np.isfinite(g)) and np.abs(g_ref).max() > 0
     np.testing.assert_allclose(float(got["quad"]), float(ref["quad"]), rtol=1e-5)
     assert np.abs(g - g_ref).max() < 1e-4 * np.abs(g_ref).max(), np.abs(g - g_ref).max() / np.abs(g_ref).max()
+
+
+def test_both_block_solves_give_the_same_substep(runs):
+    """The chain step's two block-tridiagonal solves (PCR, an accelerator's default; the block
+    Thomas scan, a CPU's) give the same first substep of the short print (contacts, hold,
+    connects): the rest of this file checks the backend's default against MJX."""
+    sim_c, _ = _sims()
+    pla = runs["pla"]
+    s0 = _mid_print(sim_c, pla)
+    cmd = jnp.asarray(_command(np.asarray(s0.nozzle)))
+    dt = float(runs["chain"][1][1]["dt"])
+    p1 = s0.nozzle + (cmd[:2] - s0.nozzle) / SUBSTEPS
+    got = {}
+    for meth in C.METHODS:
+        sim = F.build(dataclasses.replace(sim_c.cfg, tridiag=meth))
+        got[meth] = jax.jit(lambda s, sim=sim: F.strand._substep(sim, pla, s, p1, dt, jnp.bool_(True),
+                                                                 jnp.bool_(True)).data)(s0)
+    assert C.resolve_method("auto") == ("scan" if jax.default_backend() == "cpu" else "pcr")
+    for k in ("qacc", "qvel", "qpos"):
+        a, b = np.asarray(getattr(got["pcr"], k)), np.asarray(getattr(got["scan"], k))
+        assert np.all(np.isfinite(a)) and np.abs(a).max() > 0
+        assert np.max(np.abs(a - b)) < 1e-5 * np.max(np.abs(a)), k
+    np.testing.assert_allclose(np.asarray(got[C.resolve_method("auto")].qacc), runs["chain"][1][0]["qacc"], rtol=0,
+                               atol=1e-6 * np.abs(runs["chain"][1][0]["qacc"]).max())
+    with pytest.raises(ValueError, match="SimConfig.tridiag"):
+        F.build(dataclasses.replace(sim_c.cfg, tridiag="lu"))
 
 
 def test_print_value_matches_mjx(runs):

@@ -155,9 +155,10 @@ def test_experiment_entry_point_runs_the_method_with_the_noise_free_comparison(t
 
 
 def test_experiment_entry_point_trains_ddpg_and_compares_noise_free_prints(tiny, tmp_path, capsys):
-    """The quick start's path (`--method ddpg`, the default): 2 seeds trained in one program, then
-    the seeds' noise-free learned prints and the feedforward print in one batch; the batch's
-    feedforward row is the feedforward print run on its own."""
+    """The quick start's path (`--method ddpg`, the default): 2 seeds trained in one program, whose
+    episode program (no exploration, no updates) then prints the seeds' noise-free policies and
+    the feedforward; seed 0's row is its saved policy printed on its own by `rollout.rollout`,
+    and the feedforward row that policy with its correction scale at 0."""
     from experiments import common
     from fp_jax.task import rollout
 
@@ -171,12 +172,25 @@ def test_experiment_entry_point_trains_ddpg_and_compares_noise_free_prints(tiny,
     learned, ff = m["learned_policy_noise_free"], m["feedforward_noise_free"]
     assert np.asarray(learned["dev_mean_mm"]).shape == (2,) and np.all(np.isfinite(learned["dev_mean_mm"]))
     assert np.asarray(m["episode_reward_mean"]).shape == (2, 2)
+    from fp_jax.hardware import loop
+    from fp_jax.learn import ddpg, train
+
     cfg = common.ExperimentConfig(task="straight_line", curve_points=str(csv), n_steps=3)
     _, env, params = common.build(cfg.check())
-    s, tr = jax.jit(lambda p: rollout.rollout(env, p, rollout.feedforward_policy(env)))(params)
-    dev_mean, dev_max = rollout.settled_deviation(env, s)
-    np.testing.assert_allclose(ff["dev_mean_mm"], 1e3 * float(dev_mean), rtol=1e-4)
-    np.testing.assert_allclose(ff["reward_mean"], float(np.mean(tr.corr)), rtol=1e-4)
+    template = ddpg.init(jax.random.PRNGKey(1), env.obs_dim, env.act_dim, cfg.hyper, train.TrainConfig().net,
+                         env.action_scale)
+    seed0 = loop.load_policy((tmp_path / "exp" / "policy").resolve(), template)
+    print_of = jax.jit(lambda d: rollout.rollout(env, params, train.greedy_policy(env, d)))
+    # seed 0's saved policy printed on its own, and with the correction scale at 0 (the feedforward)
+    for row, d in (({k: v[0] for k, v in learned.items()}, seed0),
+                   (ff, seed0.replace(action_scale=jnp.zeros_like(seed0.action_scale)))):
+        s, tr = print_of(d)
+        dev_mean, dev_max = rollout.settled_deviation(env, s)
+        np.testing.assert_allclose(row["dev_mean_mm"], 1e3 * float(dev_mean), rtol=1e-4)
+        np.testing.assert_allclose(row["dev_max_mm"], 1e3 * float(dev_max), rtol=1e-4)
+        np.testing.assert_allclose(row["reward_mean"], float(np.mean(tr.corr)), rtol=1e-4)
+        np.testing.assert_allclose(row["final_reward"], float(tr.corr[-1]), rtol=1e-4)
+    assert learned["dev_mean_mm"][0] != ff["dev_mean_mm"]  # two trained episodes moved the policy
     assert (tmp_path / "exp" / "policy").is_dir() and (tmp_path / "exp" / "reward_curve.png").is_file()
 
 

@@ -11,6 +11,7 @@ import numpy as np
 from flax import struct
 from mujoco import mjx
 
+from fp_jax.sim.chain.tridiag import AUTO, METHODS
 from fp_jax.sim.material import PLA, check
 
 @dataclasses.dataclass(frozen=True)
@@ -35,6 +36,7 @@ class SimConfig:
     ls_iterations: int = 4
     bed_z: float | None = None  # bed surface height; default -nozzle radius (bead centre at z=0)
     solver: str = "chain"  # "mjx": mjx.step; "chain": fp_jax.sim.chain.step (block-tridiagonal, ~linear in N)
+    tridiag: str = "auto"  # the chain solver's block solve: "pcr", "scan", "auto" (scan on a CPU, pcr on a GPU)
     axial: bool = True  # axial Maxwell element: segments stretch under tension (False: fixed lengths)
 
 
@@ -131,6 +133,8 @@ def build(cfg: SimConfig = SimConfig(), pla: PLA = PLA()) -> Filament:
     The C MuJoCo model (`mj_model`) keeps refsafe on.
     """
     check(pla)
+    if cfg.tridiag not in METHODS + (AUTO,):
+        raise ValueError(f"SimConfig.tridiag must be one of {METHODS + (AUTO,)}, got {cfg.tridiag!r}")
     m = mj_model(cfg, pla)
     m.opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_REFSAFE)
     return Filament(cfg=cfg, mjx_model=mjx.put_model(m))

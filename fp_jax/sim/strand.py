@@ -324,7 +324,7 @@ def _substep(sim: Filament, pla: PLA, state: FilamentState, p_new, dt, extruding
     weight = jnp.where(active, (state.mass + jnp.where(tip, state.mass_pending, 0.0)) * pla.gravity, 0.0)
     xfrc = jnp.zeros((n + 1, 6)).at[1:, 2].set(-weight)
     d = state.data.replace(eq_active=eq_active, xfrc_applied=xfrc)
-    d = physics_step(cfg.solver)(m, d)
+    d = physics_step(cfg.solver, cfg.tridiag)(m, d)
     state = state.replace(data=d, rest_angle=rest, stiffness=k_new)
 
     s2, e2 = segment_ends(state)

@@ -204,7 +204,12 @@ def print_record(env, params, policy: Callable, key: jax.Array | None = None) ->
 def settled_deviation(env, state):
     """(mean, max) distance in metres of the strand's centre-line nodes in `state` (an env
     State, e.g. a rollout's final one) from the desired curve (simulator ground truth)."""
+    return info_deviation(env, state.info)
+
+
+def info_deviation(env, info):
+    """`settled_deviation` from an env State's `info` (its "nodes" and "mask")."""
     poly = curves.dense_polyline(env.curve)
-    d = curves.distance_to_polyline(state.info["nodes"][1:], poly)
-    m = state.info["mask"]
+    d = curves.distance_to_polyline(info["nodes"][1:], poly)
+    m = info["mask"]
     return jnp.sum(jnp.where(m, d, 0.0)) / jnp.maximum(jnp.sum(m), 1), jnp.max(jnp.where(m, d, 0.0))

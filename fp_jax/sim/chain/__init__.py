@@ -11,7 +11,8 @@ from fp_jax.sim.chain.step import (
     solve,
     step,
 )
-from fp_jax.sim.chain.tridiag import BLOCK, METHODS, tridiag_solve
+from fp_jax.sim.chain.tridiag import BLOCK, METHODS, resolve_method, tridiag_solve
 
 __all__ = ["BLOCK", "METHODS", "SOLVERS", "Rows", "blocks", "blocks_dense", "compress", "fwd_position", "implicit",
-           "layout", "mass_blocks", "physics_step", "solve", "step", "tridiag_solve", "validate"]
+           "layout", "mass_blocks", "physics_step", "resolve_method", "solve", "step", "tridiag_solve",
+           "validate"]

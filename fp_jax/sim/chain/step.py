@@ -27,7 +27,7 @@ from mujoco import mjx
 
 from fp_jax.sim import mjx_private as P
 from fp_jax.sim.chain.rows import Rows, blocks, compress, layout, validate
-from fp_jax.sim.chain.tridiag import BLOCK, _sym, tridiag_solve
+from fp_jax.sim.chain.tridiag import AUTO, BLOCK, _sym, resolve_method, tridiag_solve
 
 # ----------------------------------------------------------------------------------------------
 # position stage: tendons, tendon armature, constraint rows (all compressed)
@@ -300,7 +300,7 @@ def _linesearch(m, d, ctx, efc: Rows):
                        Jaref=ctx.Jaref + alpha * (efc @ s))
 
 
-def solve(m, d, method: str = "pcr", efc: Rows | None = None):
+def solve(m, d, method: str = AUTO, efc: Rows | None = None):
     """`solver.solve` (Newton, pyramidal) with the block-tridiagonal Hessian solve and the
     compressed J in every matvec (MJX's own Context / line search / constraint update run with
     `efc` standing in for efc_J); the warm-start choice reuses the context it evaluated (MJX
@@ -349,7 +349,7 @@ def solve(m, d, method: str = "pcr", efc: Rows | None = None):
     return P.replace_impl(d, efc_J=efc_j, efc_force=ctx.efc_force)
 
 
-def implicit(m, d, method: str = "pcr", ten: Rows | None = None):
+def implicit(m, d, method: str = AUTO, ten: Rows | None = None):
     """`forward.implicit` (implicitfast) with qm = M - dt qDeriv assembled in 3x3 blocks.
     `ten` None: tendon rows compressed from the data's dense ten_J."""
     nb = m.nv // BLOCK
@@ -385,12 +385,14 @@ def implicit(m, d, method: str = "pcr", ten: Rows | None = None):
     return P.advance(m, d, d.act_dot, qacc)
 
 
-def step(m: mjx.Model, d: mjx.Data, method: str = "pcr") -> mjx.Data:
+def step(m: mjx.Model, d: mjx.Data, method: str = AUTO) -> mjx.Data:
     """Drop-in for `mjx.step` on a validated chain model (see `validate`): same physics, with
     every constraint / tendon Jacobian compressed (`Rows`) and the Newton Hessian and the
     implicitfast matrix solved block-tridiagonally: cost linear in N. The dense efc_J and
-    ten_J are passed through unchanged (never materialised; `Rows.dense` rebuilds them)."""
+    ten_J are passed through unchanged (never materialised; `Rows.dense` rebuilds them).
+    `method`: the block-tridiagonal solve (`tridiag.resolve_method`: "pcr", "scan" or "auto")."""
     validate(m)
+    method = resolve_method(method)
     lay = layout(m)
     d, efc, ten = fwd_position(m, d, lay)
     d = fwd_velocity(m, d, ten)
@@ -406,10 +408,12 @@ def step(m: mjx.Model, d: mjx.Data, method: str = "pcr") -> mjx.Data:
 SOLVERS = ("chain", "mjx")
 
 
-def physics_step(name: str):
-    """The substep function of `SimConfig.solver`: "chain" (`step`) or "mjx" (`mjx.step`)."""
+def physics_step(name: str, tridiag: str = AUTO):
+    """The substep function of `SimConfig.solver`: "chain" (`step` with the block-tridiagonal
+    solve `tridiag`, `SimConfig.tridiag`) or "mjx" (`mjx.step`)."""
     if name == "chain":
-        return step
+        method = resolve_method(tridiag)
+        return lambda m, d: step(m, d, method)
     if name == "mjx":
         return mjx.step
     raise ValueError(f"SimConfig.solver must be one of {SOLVERS}, got {name!r}")

@@ -11,6 +11,20 @@ import jax.numpy as jnp
 
 BLOCK = 3  # dofs per body (slide x, slide z, hinge y in the strand)
 METHODS = ("pcr", "scan")
+AUTO = "auto"
+
+
+def resolve_method(method: str = AUTO) -> str:
+    """The solve `method` names: "pcr", "scan", or "auto" = "scan" on a CPU backend and "pcr" on
+    an accelerator (the default backend at trace time). On a CPU the scan's O(N) work beats PCR's
+    O(N log N) and its program is a third of the size: measured on a 2-core CPU, a 10-move print
+    (N = 32) compiles in 6.9 s instead of 9.6 s and runs in 1.0 s instead of 1.6 s; on a GPU the
+    scan's N sequential steps are N kernel launches where PCR needs ceil(log2 N) levels."""
+    if method == AUTO:
+        return "scan" if jax.default_backend() == "cpu" else "pcr"
+    if method not in METHODS:
+        raise ValueError(f"method must be one of {METHODS + (AUTO,)}, got {method!r}")
+    return method
 
 
 def _chol(a):
@@ -110,13 +124,13 @@ def _block_thomas(diag, upper, rhs):
     return x
 
 
-def tridiag_solve(diag, upper, rhs, method: str = "pcr"):
+def tridiag_solve(diag, upper, rhs, method: str = AUTO):
     """Solve the symmetric positive definite block-tridiagonal system H x = rhs.
 
     diag: (N, b, b) diagonal blocks H[i, i]; upper: (N - 1, b, b) blocks H[i, i + 1] (H[i + 1, i]
     is its transpose); rhs: (N, b) or (N, b, k). Returns x with rhs's shape. `method`: "pcr"
-    (parallel cyclic reduction, ceil(log2 N) levels of batched b x b solves: few kernels on a GPU)
-    or "scan" (block Thomas, a sequential scan over N). Both are plain jnp ops (jit, vmap); the
+    (parallel cyclic reduction, ceil(log2 N) levels of batched b x b solves: few kernels on a GPU),
+    "scan" (block Thomas, a sequential scan over N) or "auto" (`resolve_method`). All are plain jnp ops (jit, vmap); the
     reverse-mode derivative is the adjoint solve (custom VJP; diag blocks must be symmetric, as H
     is; forward-mode jvp is not defined).
     """
@@ -128,8 +142,7 @@ def tridiag_solve(diag, upper, rhs, method: str = "pcr"):
         raise ValueError(f"upper must have shape (N - 1, b, b) = {(n - 1, b, b)}, got {upper.shape}")
     if rhs.ndim not in (2, 3) or rhs.shape[:2] != (n, b):
         raise ValueError(f"rhs must have shape (N, b) or (N, b, k) with (N, b) = {(n, b)}, got {rhs.shape}")
-    if method not in METHODS:
-        raise ValueError(f"method must be one of {METHODS}, got {method!r}")
+    method = resolve_method(method)
     vec = rhs.ndim == 2
     r = rhs[..., None] if vec else rhs
     dtype = jnp.result_type(diag, upper, r)
