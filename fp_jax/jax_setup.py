@@ -1,7 +1,8 @@
 """Process-wide JAX settings that experiments and tests share.
 
-Only the persistent compilation cache lives here: MJX programs take 10-20 s to compile on a CPU,
-and the cache makes the second run of a test or experiment pay that once.
+The persistent compilation cache (MJX programs take 5-25 s to compile on a CPU, and the cache
+makes the second run of a test or experiment pay that once) and XLA's CPU flags (`XLA_CPU_FLAGS`,
+set in XLA_FLAGS when `fp_jax` is imported, before the CPU backend starts).
 """
 
 from __future__ import annotations
@@ -12,6 +13,25 @@ from pathlib import Path
 import jax
 
 _DEFAULT_CACHE = Path(__file__).resolve().parents[1] / ".jax_cache"
+
+# XLA's CPU backend with its legacy loop emitter instead of the MLIR fusion emitters: measured on
+# a 2-core CPU, a 10-move semicircle print compiles in 4.4 s instead of 6.9 s (runs in 1.0 s
+# either way) and a reverse-mode program of 32 substeps in 14 s instead of 24 s. CPU only (GPUs
+# ignore xla_cpu_* flags).
+XLA_CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+
+
+def set_xla_cpu_flags(environ=os.environ) -> str:
+    """Add each of `XLA_CPU_FLAGS` to environ["XLA_FLAGS"] unless XLA_FLAGS already sets that
+    flag (a user's own value wins); `FP_JAX_XLA_DEFAULTS=0` leaves XLA_FLAGS alone. Takes effect
+    only before the process's first JAX computation. Returns the XLA_FLAGS value."""
+    flags = environ.get("XLA_FLAGS", "")
+    if environ.get("FP_JAX_XLA_DEFAULTS", "1") != "0":
+        for flag in XLA_CPU_FLAGS:
+            if flag.split("=")[0] not in flags:
+                flags = f"{flags} {flag}".strip()
+        environ["XLA_FLAGS"] = flags
+    return flags
 
 
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
