@@ -177,7 +177,8 @@ def run(cfg: ExperimentConfig) -> dict:
     ilc_summary = None
     if cfg.ilc_prints > 0:
         params, ilc_summary = ilc_feedforward(cfg, env, params)
-    tcfg = train.TrainConfig(n_episodes=cfg.episodes, max_updates_per_step=int(cfg.hyper.updates_per_step))
+    # hyper.updates_per_step (traced) runs up to the static maximum; 0 updates is a valid setting
+    tcfg = train.TrainConfig(n_episodes=cfg.episodes, max_updates_per_step=max(1, int(cfg.hyper.updates_per_step)))
     progress = Progress(cfg.episodes, cfg.seeds, name)
     init_fn, episode_fn = train.make_train_parts(tcfg, env)
     keys = jax.random.split(jax.random.PRNGKey(cfg.seed), cfg.seeds)
