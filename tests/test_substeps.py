@@ -65,7 +65,8 @@ def test_own_count_move_equals_a_step_at_that_count(sim):
     vg = jax.value_and_grad
     vg_scan = jax.jit(lambda s, c: vg(_tip_height(sim, lambda c: F.move(sim, PLA, s, c, "scan")), has_aux=True)(c))
     vg_ref = jax.jit(lambda s, c: vg(_tip_height(ref, lambda c: F.step(ref, PLA, s, c)), has_aux=True)(c))
-    s1 = move_while(_start(sim), MOVES[0])
+    # committed on the device like the outputs it is called with next (else the second call compiles again)
+    s1 = move_while(jax.device_put(_start(sim), jax.devices()[0]), MOVES[0])
     assert [int(F.move_substeps(sim, p, c)) for p, c in [(jnp.zeros(2), MOVES[0]), (s1.nozzle, MOVES[1])]] == [K_OWN] * 2
     s2 = move_while(s1, MOVES[1])
     (_, s_scan), g_scan = vg_scan(s1, MOVES[1])

@@ -17,9 +17,10 @@ AUTO = "auto"
 def resolve_method(method: str = AUTO) -> str:
     """The solve `method` names: "pcr", "scan", or "auto" = "scan" on a CPU backend and "pcr" on
     an accelerator (the default backend at trace time). On a CPU the scan's O(N) work beats PCR's
-    O(N log N) and its program is a third of the size: measured on a 2-core CPU, a 10-move print
-    (N = 32) compiles in 6.9 s instead of 9.6 s and runs in 1.0 s instead of 1.6 s; on a GPU the
-    scan's N sequential steps are N kernel launches where PCR needs ceil(log2 N) levels."""
+    O(N log N) and its program is smaller (PCR unrolls its levels): on a 2-core CPU the semicircle's
+    10-move print (N = 46) compiles in 7.0 s instead of 9.0 s and runs in 1.06 s instead of 1.42 s
+    (`benchmarks.cpu_codegen`); on a GPU the scan's N sequential steps are N kernel launches where
+    PCR needs ceil(log2 N) levels."""
     if method == AUTO:
         return "scan" if jax.default_backend() == "cpu" else "pcr"
     if method not in METHODS:
@@ -130,9 +131,9 @@ def tridiag_solve(diag, upper, rhs, method: str = AUTO):
     diag: (N, b, b) diagonal blocks H[i, i]; upper: (N - 1, b, b) blocks H[i, i + 1] (H[i + 1, i]
     is its transpose); rhs: (N, b) or (N, b, k). Returns x with rhs's shape. `method`: "pcr"
     (parallel cyclic reduction, ceil(log2 N) levels of batched b x b solves: few kernels on a GPU),
-    "scan" (block Thomas, a sequential scan over N) or "auto" (`resolve_method`). All are plain jnp ops (jit, vmap); the
-    reverse-mode derivative is the adjoint solve (custom VJP; diag blocks must be symmetric, as H
-    is; forward-mode jvp is not defined).
+    "scan" (block Thomas, a sequential scan over N) or "auto" (`resolve_method`). Both are plain
+    jnp ops (jit, vmap); the reverse-mode derivative is the adjoint solve (custom VJP; diag blocks
+    must be symmetric, as H is; forward-mode jvp is not defined).
     """
     diag, upper, rhs = jnp.asarray(diag), jnp.asarray(upper), jnp.asarray(rhs)
     if diag.ndim != 3 or diag.shape[1] != diag.shape[2] or diag.shape[0] < 1:
