@@ -13,6 +13,7 @@ noise-free comparison (metrics.json only)."""
 
 from __future__ import annotations
 
+import concurrent.futures
 import dataclasses
 import json
 import shutil
@@ -100,22 +101,21 @@ def ilc_feedforward(cfg: ExperimentConfig, env, params, log=print):
 
 
 def noise_free_episodes(env, episode_p, ts, hyper):
-    """The seeds' noise-free learned prints and the noise-free feedforward print, run by the
+    """The noise-free prints of the train state `ts`'s policies (one per seed), run by the
     compiled training episode `episode_p(ts, hyper)` with no exploration (sigma 0) and no updates
-    (the env's reset is deterministic, so each is `rollout.rollout` of the greedy policy, resp.
-    the feedforward with the correction scale at 0). Returns per print (Eq. 12 (mean, final),
-    settled deviation (mean, max) m, diverged): (seeds,) arrays, then scalars for the feedforward."""
+    (the env's reset is deterministic, so each is `rollout.rollout` of the greedy policy). Returns
+    (Eq. 12 (mean, final), settled deviation (mean, max) m, diverged), each (seeds,)."""
     quiet = hyper.replace(sigma=0.0, updates_per_step=0)
-    copy = lambda t: jax.tree_util.tree_map(jnp.copy, t)  # noqa: E731  (the program donates its input)
+    m = episode_p(jax.tree_util.tree_map(jnp.copy, ts), quiet)[1]  # a copy: the program donates its input
+    dev = jax.vmap(lambda i: rollout.info_deviation(env, i))(m["final_info"])
+    return (m["corr_mean"], m["corr_final"]), dev, m["diverged"]
 
-    def read(m):
-        info = m["final_info"]
-        return (m["corr_mean"], m["corr_final"]), jax.vmap(lambda i: rollout.info_deviation(env, i))(info), m["diverged"]
 
-    learned = read(episode_p(copy(ts), quiet)[1])
+def noise_free_feedforward(env, episode_p, ts, hyper):
+    """The noise-free feedforward print: `noise_free_episodes` of any train state with its
+    correction scale at 0 (the same print for every seed; seed 0's is returned, as scalars)."""
     ff_ts = ts.replace(ddpg=ts.ddpg.replace(action_scale=jnp.zeros_like(ts.ddpg.action_scale)))
-    ff = jax.tree_util.tree_map(lambda x: x[0], read(episode_p(copy(ff_ts), quiet)[1]))
-    return learned, ff
+    return jax.tree_util.tree_map(lambda x: x[0], noise_free_episodes(env, episode_p, ff_ts, hyper))
 
 
 def run_prints(cfg: ExperimentConfig) -> dict:
@@ -200,12 +200,24 @@ def run(cfg: ExperimentConfig) -> dict:
     print(f"[{name}] compiled in {t_compile:.0f} s; training", flush=True)
     progress.start()
     ts, per_episode = init_p(keys), []
+    # the training runs on one core: the feedforward print (independent of it) and the GIFs'
+    # replay program run beside it, in a thread
+    pool = concurrent.futures.ThreadPoolExecutor(1)
+    # (a copy made here, before the first episode donates ts)
+    ff_eval = pool.submit(noise_free_feedforward, env, episode_p, jax.tree_util.tree_map(jnp.copy, ts), cfg.hyper)
+    replay = None
+    if cfg.video:
+        from fp_jax.report import video
+
+        replay = pool.submit(video.replay_program, env, params)
+    pool.shutdown(wait=False)
     for e in range(cfg.episodes):
         ts, m = episode_p(ts, cfg.hyper)
         per_episode.append(m)
         progress(np.full(cfg.seeds, e + 1), *(m[f] for f in FIELDS))
     metrics = jax.tree_util.tree_map(lambda *x: jnp.stack(x, 1), *per_episode)  # (seeds, episodes, ...)
-    (g_corr, g_dev, g_div), (ff_corr, ff_dev, ff_div) = noise_free_episodes(env, episode_p, ts, cfg.hyper)
+    g_corr, g_dev, g_div = noise_free_episodes(env, episode_p, ts, cfg.hyper)
+    ff_corr, ff_dev, ff_div = ff_eval.result()
     policies = ts.ddpg
     metrics, g_corr, g_dev, g_div, ff_corr, ff_dev, ff_div = jax.device_get(
         (metrics, g_corr, g_dev, g_div, ff_corr, ff_dev, ff_div))
@@ -238,7 +250,7 @@ def run(cfg: ExperimentConfig) -> dict:
         "max_gap_m": float(np.max(info["max_gap"])),
     }
     (out / "metrics.json").write_text(json.dumps(summary, indent=2))
-    write_figures(out, cfg, env, params, metrics, rewards)
+    write_figures(out, cfg, env, params, metrics, rewards, replay.result() if replay is not None else None)
     from fp_jax.hardware import loop
 
     shutil.rmtree(out / "policy", ignore_errors=True)
@@ -255,8 +267,9 @@ def run(cfg: ExperimentConfig) -> dict:
     return summary
 
 
-def write_figures(out: Path, cfg: ExperimentConfig, env, params, metrics, rewards):
-    """reward_curve.png, episodes.png (seed 0, episodes 1, 2, 5, 10) and the GIFs."""
+def write_figures(out: Path, cfg: ExperimentConfig, env, params, metrics, rewards, replay=None):
+    """reward_curve.png, episodes.png (seed 0, episodes 1, 2, 5, 10) and the GIFs (`replay`: a
+    `video.replay_program` of (env, params), else compiled here)."""
     from fp_jax.report import figures, video
 
     figures.reward_curve(out / "reward_curve.png", rewards, f"{env.curve.name}: training episodes")
@@ -271,7 +284,7 @@ def write_figures(out: Path, cfg: ExperimentConfig, env, params, metrics, reward
     if cfg.video:
         for e in sorted({1, cfg.episodes}):
             video.write_gif(out / f"print_episode_{e}.gif", env, params, np.asarray(metrics["actions"][0, e - 1]),
-                            label=f"{env.curve.name} ep {e}")
+                            label=f"{env.curve.name} ep {e}", replay=replay)
 
 
 def main(task: str, description: str | None = None, argv=None):

@@ -99,11 +99,14 @@ def test_sim_rig_holds_the_tip_for_its_release_delay():
 def test_replay_ends_on_the_env_strand(episodes):
     """`report.video.trace_print` replays the same substeps as `PrintEnv.step` (moves at their own
     count, the dwell, the settle): its last frame is the env's settled strand and its clock runs
-    through the dwell."""
+    through the dwell. Through the ahead-of-time program (`video.replay_program`, as the
+    experiments compile it beside the training; the jitted default is
+    tests/test_tasks_progress_report.py's)."""
     from fp_jax.report import video
 
     e, p0, (_, s3) = episodes
-    times, nodes, radius, mask, nozzle = video.trace_print(e, p0, p0.feedforward)  # released at once
+    replay = video.replay_program(e, p0)
+    times, nodes, radius, mask, nozzle = video.trace_print(e, p0, p0.feedforward, replay)  # released at once
     np.testing.assert_allclose(nodes[-1], np.asarray(s3.info["nodes"])[0], atol=1e-6)
     np.testing.assert_array_equal(mask[-1], np.asarray(s3.info["mask"])[0])
     np.testing.assert_allclose(times[-1], float(s3.strand.time[0]), rtol=1e-4)

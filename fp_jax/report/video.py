@@ -55,11 +55,19 @@ def _replay(env, params, actions):
     return geo, sched.dt, active
 
 
-def trace_print(env, params, actions):
+def replay_program(env, params):
+    """The replay of `trace_print` compiled ahead of time for (env, params), as `replay=` for
+    `trace_print` / `write_gif`: compiling it in a thread while a training runs on one core
+    keeps its compile off the critical path."""
+    return _replay.lower(env, params, jax.ShapeDtypeStruct((env.n_steps, 3), jnp.float32)).compile()
+
+
+def trace_print(env, params, actions, replay=None):
     """Replay `actions` (n_steps, 3) (as commanded; clipped here as the env clips them):
     returns (times (K,) s, nodes (K, N+1, 2) m, radius (K, N) m, mask (K, N), nozzle (K, 2) m)
-    for all K substeps of the moves, dwells and the settle."""
-    geo, dt, active = jax.device_get(_replay(env, params, jnp.asarray(actions, jnp.float32)))
+    for all K substeps of the moves, dwells and the settle. `replay`: `replay_program(env, params)`."""
+    a = jnp.asarray(actions, jnp.float32)
+    geo, dt, active = jax.device_get(_replay(env, params, a) if replay is None else replay(params, a))
     keep = np.asarray(active)
     times = np.cumsum(np.asarray(dt)[keep])
     nodes, radius, mask, nozzle = (np.asarray(g)[keep] for g in geo)
@@ -67,12 +75,13 @@ def trace_print(env, params, actions):
 
 
 def write_gif(path: Path, env, params, actions, fps: float = 10.0, render: RenderConfig = RenderConfig(),
-              label: str = "") -> int:
+              label: str = "", replay=None) -> int:
     """Render the print of `actions` at `fps` frames per simulated second (the nozzle stays in
-    view until the print's end, then the settle) to an animated GIF; returns the frame count."""
+    view until the print's end, then the settle) to an animated GIF; returns the frame count.
+    `replay`: as for `trace_print`."""
     from PIL import Image, ImageDraw
 
-    times, nodes, radius, mask, nozzle = trace_print(env, params, actions)
+    times, nodes, radius, mask, nozzle = trace_print(env, params, actions, replay)
     if not np.all(np.isfinite(nodes)):
         raise ValueError("the print diverged (non-finite strand); no video written")
     t_frames = np.arange(0.0, times[-1] + 1e-9, 1.0 / fps)
