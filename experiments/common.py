@@ -104,9 +104,10 @@ def noise_free_episodes(env, episode_p, ts, hyper):
     """The noise-free prints of the train state `ts`'s policies (one per seed), run by the
     compiled training episode `episode_p(ts, hyper)` with no exploration (sigma 0) and no updates
     (the env's reset is deterministic, so each is `rollout.rollout` of the greedy policy). Returns
-    (Eq. 12 (mean, final), settled deviation (mean, max) m, diverged), each (seeds,)."""
+    (Eq. 12 (mean, final), settled deviation (mean, max) m, diverged), each (seeds,). The program
+    donates `ts`: pass a copy of a state still needed."""
     quiet = hyper.replace(sigma=0.0, updates_per_step=0)
-    m = episode_p(jax.tree_util.tree_map(jnp.copy, ts), quiet)[1]  # a copy: the program donates its input
+    m = episode_p(ts, quiet)[1]
     dev = jax.vmap(lambda i: rollout.info_deviation(env, i))(m["final_info"])
     return (m["corr_mean"], m["corr_final"]), dev, m["diverged"]
 
@@ -216,7 +217,7 @@ def run(cfg: ExperimentConfig) -> dict:
         per_episode.append(m)
         progress(np.full(cfg.seeds, e + 1), *(m[f] for f in FIELDS))
     metrics = jax.tree_util.tree_map(lambda *x: jnp.stack(x, 1), *per_episode)  # (seeds, episodes, ...)
-    g_corr, g_dev, g_div = noise_free_episodes(env, episode_p, ts, cfg.hyper)
+    g_corr, g_dev, g_div = noise_free_episodes(env, episode_p, jax.tree_util.tree_map(jnp.copy, ts), cfg.hyper)
     ff_corr, ff_dev, ff_div = ff_eval.result()
     policies = ts.ddpg
     metrics, g_corr, g_dev, g_div, ff_corr, ff_dev, ff_div = jax.device_get(
