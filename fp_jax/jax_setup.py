@@ -14,11 +14,15 @@ import jax
 
 _DEFAULT_CACHE = Path(__file__).resolve().parents[1] / ".jax_cache"
 
-# XLA's CPU backend with its legacy loop emitter instead of the MLIR fusion emitters: measured on
-# a 2-core CPU, a 10-move semicircle print compiles in 4.4 s instead of 6.9 s (runs in 1.0 s
-# either way) and a reverse-mode program of 32 substeps in 14 s instead of 24 s. CPU only (GPUs
-# ignore xla_cpu_* flags).
-XLA_CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false",)
+# XLA's CPU backend (GPUs ignore xla_cpu_* flags), measured on a 2-core CPU:
+# - its legacy loop emitter instead of the MLIR fusion emitters: a 10-move semicircle print
+#   compiles in 4.4 s instead of 6.9 s (runs in 1.0 s either way) and a reverse-mode program of
+#   32 substeps in 14 s instead of 24 s;
+# - no YNNPACK library fusions (an empty list of fusion types): XLA hands small reductions and
+#   dots to YNNPACK, whose per-call cost dwarfs the strand's (3 x 3)-block work (one contact-frame
+#   product took 160 us a substep in a batch of 4 envs); the semicircle print runs in 0.94 s
+#   instead of 1.11 s, and a batch of 4 in 2.9 s instead of 3.6 s.
+XLA_CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_experimental_ynn_fusion_type=")
 
 
 def set_xla_cpu_flags(environ=os.environ) -> str:

@@ -90,9 +90,11 @@ def dense_jnp(diag, upper):
 _SOLVE = {m: jax.jit(lambda d, u, r, m=m: C.tridiag_solve(d, u, r, m)) for m in C.METHODS}
 
 
-@pytest.mark.parametrize("method,n", [("pcr", 1), ("pcr", 13), ("scan", 13)])
+@pytest.mark.parametrize("method,n", [("pcr", 1), ("pcr", 13), ("scan", 1), ("scan", 2), ("scan", 3), ("scan", 13),
+                                      ("scan", 14), ("scan", 29)])
 def test_tridiag_solve_matches_dense(method, n):
-    """Random SPD systems, N not a power of two included; (N, 3) and (N, 3, k) right-hand sides."""
+    """Random SPD systems, N not a power of two included (the scan's odd-even reduction and its two
+    lanes, which meet at a middle block, at odd and even N; 29 blocks: two halvings); (N, 3) and (N, 3, k) right-hand sides."""
     _, _, diag, upper, rhs = random_system(n, n)
     h = dense(np.asarray(diag, np.float64), np.asarray(upper, np.float64))
     rhs2 = np.stack([rhs, np.roll(rhs, 1, 0)], -1)  # two right-hand sides

@@ -3,7 +3,7 @@
 Every row of the strand's constraint Jacobian (connect equalities, contacts) and tendon
 Jacobian touches at most two neighbouring bodies, so J is stored as (r, 2, 3) values plus a
 static first-body index known from the model (`layout`): J x is a gather and a 6-term dot,
-J^T f a segment_sum, J^T D J a block-tridiagonal matrix (`Rows.blocks`). `validate` refuses a
+J^T f a segment_sum (both by static slices: `fp_jax.sim.chain.static_index`), J^T D J a block-tridiagonal matrix (`Rows.blocks`). `validate` refuses a
 model the compressed path cannot represent, naming what is unsupported.
 """
 
@@ -17,6 +17,7 @@ from flax import struct
 from mujoco import mjx
 
 from fp_jax.sim import mjx_private as P
+from fp_jax.sim.chain import static_index as SI
 from fp_jax.sim.chain.tridiag import BLOCK
 
 
@@ -50,14 +51,14 @@ class Rows:
         """J x for x (nv,): (r,)."""
         k = self._idx()
         xb = x.reshape(self.nv // BLOCK, BLOCK)
-        return jnp.sum(self.vals[:, 0] * xb[k], -1) + jnp.sum(self.vals[:, 1] * xb[k + 1], -1)
+        return jnp.sum(self.vals[:, 0] * SI.take(xb, k), -1) + jnp.sum(self.vals[:, 1] * SI.take(xb, k + 1), -1)
 
     def tdot(self, f):
         """J^T f for f (r,): (nv,)."""
         k, nb = self._idx(), self.nv // BLOCK
         seg = np.concatenate([k, k + 1])
         contrib = jnp.concatenate([self.vals[:, 0] * f[:, None], self.vals[:, 1] * f[:, None]])
-        return jax.ops.segment_sum(contrib, seg, num_segments=nb).reshape(-1)
+        return SI.segment_sum(contrib, seg, nb).reshape(-1)
 
     def dense(self):
         """The (r, nv) matrix (for tests and API compatibility; O(r nv))."""
@@ -97,7 +98,9 @@ def _blocks_compact(vals, first, weight, nb):
     aa = wa[:, :, None] * ja[:, None, :]
     bb = (w[:, None] * jb)[:, :, None] * jb[:, None, :]
     ab = wa[:, :, None] * jb[:, None, :]
-    seg = np.concatenate([first, first + 1]) if isinstance(first, np.ndarray) else jnp.concatenate([first, first + 1])
+    if isinstance(first, np.ndarray):  # a static layout (`Rows`)
+        return SI.segment_sum(aa, first, nb) + SI.segment_sum(bb, first + 1, nb), SI.segment_sum(ab, first, nb - 1)
+    seg = jnp.concatenate([first, first + 1])
     diag = jax.ops.segment_sum(jnp.concatenate([aa, bb]), seg, num_segments=nb)
     upper = jax.ops.segment_sum(ab, first, num_segments=nb - 1)
     return diag, upper

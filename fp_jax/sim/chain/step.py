@@ -26,6 +26,7 @@ import numpy as np
 from mujoco import mjx
 
 from fp_jax.sim import mjx_private as P
+from fp_jax.sim.chain import static_index as SI
 from fp_jax.sim.chain.rows import Rows, blocks, compress, layout, validate
 from fp_jax.sim.chain.tridiag import AUTO, BLOCK, _sym, resolve_method, tridiag_solve
 
@@ -39,8 +40,8 @@ def _body_jac(m, d, body, point):
     own 3 dofs of MuJoCo bodies `body` (static (k,), 0 = world: zero) at points (k, 3) (m)."""
     nb = m.nv // BLOCK
     body = np.asarray(body, int)
-    cd = d.cdof.reshape(nb, BLOCK, 6)[np.clip(body - 1, 0, nb - 1)]  # (k, 3, 6)
-    offset = point - d.subtree_com[np.asarray(m.body_rootid)[body]]
+    cd = SI.take(d.cdof.reshape(nb, BLOCK, 6), np.clip(body - 1, 0, nb - 1))  # (k, 3, 6)
+    offset = point - SI.take(d.subtree_com, np.asarray(m.body_rootid)[body])
     jacp = cd[..., 3:] + jnp.cross(cd[..., :3], offset[:, None, :])
     mask = (body > 0)[:, None, None]
     return jacp * mask, cd[..., :3] * mask
@@ -55,7 +56,7 @@ def tendon(m, d, lay=None):
     t = lay["tendon"]
     wo = np.asarray(m.wrap_objid)[t["wrap"]]
     coef = m.wrap_prm[t["wrap"]]
-    length = jax.ops.segment_sum(coef * d.qpos[np.asarray(m.jnt_qposadr)[wo]], t["q"], int(m.ntendon))
+    length = SI.segment_sum(coef * SI.take(d.qpos, np.asarray(m.jnt_qposadr)[wo]), t["q"], int(m.ntendon))
     vals = jnp.zeros((int(m.ntendon), 2, BLOCK), d.qpos.dtype).at[t["q"], t["s"], t["c"]].add(coef)
     rows = Rows(vals=vals, first=tuple(int(v) for v in t["first"]), nv=int(m.nv))
     return d.replace(ten_length=length), rows
@@ -97,19 +98,22 @@ def tendon_armature(m, d, ten: Rows):
     return P.replace_impl(d, M=P.impl(d).M + full.reshape(m.nv, m.nv))
 
 
-def _finish(m, d, j: Rows, pos_aref, pos_imp, invweight, solref, solimp, margin, frictionloss):
-    """The row-wise tail of `constraint.make_constraint` (impedance, aref, D) on compressed rows."""
-    jv = j.dot(d.qvel)
+def _impedance(m, pos_imp, invweight, solref, solimp):
+    """`constraint._kbi` and the regulariser r of each constraint, (c,) arrays: computed once per
+    equality or contact and shared by its rows (MJX evaluates them per row)."""
 
-    def fn(jv, pos_aref, pos_imp, invweight, solref, solimp, margin, frictionloss):
+    def fn(pos_imp, invweight, solref, solimp):
         k, b, imp = P.kbi(m, solref, solimp, pos_imp)
-        r = jnp.maximum(invweight * (1 - imp) / imp, mujoco.mjMINVAL)
-        aref = -b * jv - k * imp * pos_aref
-        return aref, r, pos_aref + margin, margin, frictionloss
+        return k, b, imp, jnp.maximum(invweight * (1 - imp) / imp, mujoco.mjMINVAL)
 
-    aref, r, pos, margin, frictionloss = jax.vmap(fn)(jv, pos_aref, pos_imp, invweight, solref, solimp, margin,
-                                                      frictionloss)
-    return P.replace_impl(d, efc_D=1 / r, efc_aref=aref, efc_pos=pos, efc_margin=margin,
+    return jax.vmap(fn)(pos_imp, invweight, solref, solimp)
+
+
+def _finish(m, d, j: Rows, pos_aref, k, b, imp, r, margin, frictionloss):
+    """The row-wise tail of `constraint.make_constraint` (aref, D) on compressed rows, from each
+    row's impedance (`_impedance`)."""
+    aref = -b * j.dot(d.qvel) - k * imp * pos_aref
+    return P.replace_impl(d, efc_D=1 / r, efc_aref=aref, efc_pos=pos_aref + margin, efc_margin=margin,
                           efc_frictionloss=frictionloss)
 
 
@@ -120,14 +124,16 @@ def make_constraint(m, d, lay=None):
     efc_frictionloss set, J as `Rows`). P.impl(d).efc_J is left as it came in (not materialised)."""
     lay = layout(m) if lay is None else lay
     dt = d.qpos.dtype
-    parts = []  # (vals (r,2,3), pos_aref, pos_imp, invweight, solref (r,2), solimp (r,5), margin, frictionloss)
+    # per part: (vals (r,2,3), pos_aref (r,), margin (r,), frictionloss (r,), rows per constraint,
+    # then per constraint: pos_imp, invweight, solref (c,2), solimp (c,5))
+    parts = []
 
     c = lay["connect"]
     if c["eq"].size:
         eq = c["eq"]
         data = m.eq_data[eq]
-        pos1 = jnp.einsum("kij,kj->ki", d.xmat[c["b1"]], data[:, 0:3]) + d.xpos[c["b1"]]
-        pos2 = jnp.einsum("kij,kj->ki", d.xmat[c["b2"]], data[:, 3:6]) + d.xpos[c["b2"]]
+        pos1 = jnp.sum(SI.take(d.xmat, c["b1"]) * data[:, None, 0:3], -1) + SI.take(d.xpos, c["b1"])
+        pos2 = jnp.sum(SI.take(d.xmat, c["b2"]) * data[:, None, 3:6], -1) + SI.take(d.xpos, c["b2"])
         pos = pos1 - pos2
         jp1, _ = _body_jac(m, d, c["b1"], pos1)
         jp2, _ = _body_jac(m, d, c["b2"], pos2)
@@ -138,12 +144,11 @@ def make_constraint(m, d, lay=None):
         pos_imp = jax.vmap(P.math.norm)(pos)
         invw = m.body_invweight0[c["b1"], 0] + m.body_invweight0[c["b2"], 0]
         a3 = active[:, None]
-        rep = lambda x: jnp.repeat(x * active.reshape((-1,) + (1,) * (x.ndim - 1)), 3, axis=0)
+        mask = lambda x: x * active.reshape((-1,) + (1,) * (x.ndim - 1))
         parts.append((
             (vals * a3[:, :, None, None]).reshape(-1, 2, BLOCK),
-            (pos * a3).reshape(-1),
-            rep(pos_imp), rep(invw), rep(m.eq_solref[eq]), rep(m.eq_solimp[eq]),
-            jnp.zeros(3 * eq.size, dt), jnp.zeros(3 * eq.size, dt),
+            (pos * a3).reshape(-1), jnp.zeros(3 * eq.size, dt), jnp.zeros(3 * eq.size, dt), 3,
+            mask(pos_imp), mask(invw), mask(m.eq_solref[eq]), mask(m.eq_solimp[eq]),
         ))
 
     con = P.impl(d).contact
@@ -152,15 +157,15 @@ def make_constraint(m, d, lay=None):
         if not cc["con"].size:
             continue
         sel = cc["con"]
-        cpos, frame = con.pos[sel], con.frame[sel]
-        dist, margin_c = con.dist[sel], con.includemargin[sel]
-        friction, solref, solimp = con.friction[sel], con.solref[sel], con.solimp[sel]
+        cpos, frame = SI.take(con.pos, sel), SI.take(con.frame, sel)
+        dist, margin_c = SI.take(con.dist, sel), SI.take(con.includemargin, sel)
+        friction, solref, solimp = SI.take(con.friction, sel), SI.take(con.solref, sel), SI.take(con.solimp, sel)
         pos = dist - margin_c
         active = (pos < 0).astype(dt)
         jp1, _ = _body_jac(m, d, cc["b1"], cpos)
         jp2, _ = _body_jac(m, d, cc["b2"], cpos)
         jd = (cc["oh2"][:, :, None, None] * jp2[:, None] - cc["oh1"][:, :, None, None] * jp1[:, None])  # (k,2,3d,3x)
-        diff = jnp.einsum("kfx,ksdx->kfsd", frame, jd)  # frame @ (jac2p - jac1p).T, per slot
+        diff = jnp.sum(frame[:, :, None, None, :] * jd[:, None], -1)  # frame @ (jac2p - jac1p).T, per slot
         invw = m.body_invweight0[cc["b1"], 0] + m.body_invweight0[cc["b2"], 0]
         if dim == 1:
             j = diff[:, :1]
@@ -174,18 +179,20 @@ def make_constraint(m, d, lay=None):
         rep = lambda x, nr=nr: jnp.repeat(x, nr, axis=0)
         parts.append((
             (j * active[:, None, None, None]).reshape(-1, 2, BLOCK),
-            rep(pos * active), rep(pos), rep(invw), rep(solref), rep(solimp), rep(margin_c),
-            jnp.zeros(nr * sel.size, dt),
+            rep(pos * active), rep(margin_c), jnp.zeros(nr * sel.size, dt), nr,
+            pos, invw, solref, solimp,
         ))
 
     if not parts:
         return d, Rows(vals=jnp.zeros((0, 2, BLOCK), dt), first=(), nv=int(m.nv))
-    cat = [jnp.concatenate(x) for x in zip(*parts)]
+    cat = [jnp.concatenate(x) for x in zip(*(p[:4] for p in parts))]
     if cat[0].shape[0] != int(P.impl(d).nefc):
         raise ValueError(f"chain_solver: built {cat[0].shape[0]} constraint rows, MJX's data has nefc="
                          f"{int(P.impl(d).nefc)} (a row type the compressed path does not know)")
+    kbir = [jnp.concatenate([jnp.repeat(x, p[4], axis=0) for p, x in zip(parts, xs)])
+            for xs in zip(*(_impedance(m, *p[5:]) for p in parts))]
     rows = Rows(vals=cat[0], first=tuple(int(v) for v in lay["first"]), nv=int(m.nv))
-    return _finish(m, d, rows, *cat[1:]), rows
+    return _finish(m, d, rows, cat[1], *kbir, *cat[2:]), rows
 
 
 def fwd_position(m, d, lay=None):
@@ -243,7 +250,7 @@ def xfrc_accumulate(m, d):
     body = np.arange(1, m.nbody)
     jacp, jacr = _body_jac(m, d, body, d.xipos[1:])
     f, t = d.xfrc_applied[1:, :3], d.xfrc_applied[1:, 3:]
-    return (jnp.einsum("kdx,kx->kd", jacp, f) + jnp.einsum("kdx,kx->kd", jacr, t)).reshape(-1)
+    return (jnp.sum(jacp * f[:, None, :], -1) + jnp.sum(jacr * t[:, None, :], -1)).reshape(-1)
 
 
 def fwd_acceleration(m, d):

@@ -1,6 +1,7 @@
-"""Block-tridiagonal SPD solves with 3x3 blocks: parallel cyclic reduction (ceil(log2 N) levels
-of batched 3x3 Cholesky solves) or a block Thomas scan, reverse-differentiable through a custom
-VJP whose adjoint is another solve with the same matrix."""
+"""Block-tridiagonal SPD solves with 3x3 blocks, reverse-differentiable through a custom VJP whose
+adjoint is another solve with the same matrix: parallel cyclic reduction (ceil(log2 N) levels of
+batched 3x3 Cholesky solves; an accelerator's default) or, for a CPU, odd-even reduction down to
+a few blocks and then a block Thomas scan from both ends ("scan")."""
 
 from __future__ import annotations
 
@@ -17,10 +18,11 @@ AUTO = "auto"
 def resolve_method(method: str = AUTO) -> str:
     """The solve `method` names: "pcr", "scan", or "auto" = "scan" on a CPU backend and "pcr" on
     an accelerator (the default backend at trace time). On a CPU the scan's O(N) work beats PCR's
-    O(N log N) and its program is smaller (PCR unrolls its levels): on a 2-core CPU the semicircle's
-    10-move print (N = 46) compiles in 7.0 s instead of 9.0 s and runs in 1.06 s instead of 1.42 s
-    (`benchmarks.cpu_codegen`); on a GPU the scan's N sequential steps are N kernel launches where
-    PCR needs ceil(log2 N) levels."""
+    O(N log N) and its program is smaller (PCR unrolls all its levels): on a 2-core CPU the
+    semicircle's 10-move print (N = 46) compiled in 7.0 s instead of 9.0 s and ran in 1.06 s
+    instead of 1.42 s with a one-way scan (`benchmarks.cpu_codegen`); one solve of N = 46 takes
+    7 us against PCR's 45 us (`_reduce_solve`). On a GPU every sequential step is a kernel launch,
+    where PCR needs ceil(log2 N) levels."""
     if method == AUTO:
         return "scan" if jax.default_backend() == "cpu" else "pcr"
     if method not in METHODS:
@@ -97,32 +99,91 @@ def _pcr(diag, upper, rhs):
     return _spd_solve(d, r)
 
 
+def _mm(a, b):
+    """a @ b over the last two axes of small blocks as a broadcast multiply and a sum: XLA's CPU
+    backend fuses it with its neighbours, where a dot of 3x3 blocks is a call of its own."""
+    return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
+
+
+SCAN_UNROLL = 2
+"""Steps of the block Thomas sweeps per loop iteration (`lax.scan` unroll): measured on a 2-core
+CPU, N = 46, one right-hand side, per solve: 20 us (1), 15 us (2), 14 us (3), compile rising."""
+
+
 def _block_thomas(diag, upper, rhs):
-    """Block LDL^T (Thomas) with a sequential `lax.scan` over the N blocks (O(N) work, N steps)."""
-    b = diag.shape[-1]
-    zero = jnp.zeros((b, b), diag.dtype)
-    lo = jnp.concatenate([zero[None], jnp.swapaxes(upper, -1, -2)], 0)  # L_i = U_{i-1}^T
-    up = jnp.concatenate([upper, zero[None]], 0)
+    """Block LDL^T (Thomas) from both ends at once (a twisted factorisation): one `lax.scan` of
+    ceil(N / 2) steps whose two lanes eliminate blocks 0, 1, ... and N - 1, N - 2, ... towards the
+    middle block, which couples both, then back-substitute outwards. O(N) work in half the
+    sequential steps of a one-way sweep (each step a fixed count of small kernels on a CPU)."""
+    n, b, k = diag.shape[0], diag.shape[-1], rhs.shape[-1]
+    if n == 1:
+        return _spd_solve(diag, rhs)
+    if n % 2 == 0:  # an odd count with a decoupled identity block: the lanes meet at one block
+        diag = jnp.concatenate([diag, jnp.eye(b, dtype=diag.dtype)[None]], 0)
+        upper = jnp.concatenate([upper, jnp.zeros((1, b, b), upper.dtype)], 0)
+        rhs = jnp.concatenate([rhs, jnp.zeros((1, b, k), rhs.dtype)], 0)
+    h = diag.shape[0] // 2  # the middle block; each lane holds h blocks
+    zero = jnp.zeros((1, b, b), diag.dtype)
+    up_t = jnp.swapaxes(upper, -1, -2)  # H[i + 1, i]
+    # lane 0: blocks 0 .. h-1 (coupling to the block before: H[i, i-1], after: H[i, i+1]);
+    # lane 1: blocks N-1 .. h+1 (before in the lane is i + 1: H[i, i+1], after is i - 1: H[i, i-1])
+    lane = lambda a, c: jnp.stack([a, c], 1)
+    xs = (lane(diag[:h], diag[::-1][:h]),
+          lane(jnp.concatenate([zero, up_t[: h - 1]], 0), jnp.concatenate([zero, upper[::-1][: h - 1]], 0)),
+          lane(upper[:h], up_t[::-1][:h]),
+          lane(rhs[:h], rhs[::-1][:h]))
 
     def fwd(carry, x):
-        s_prev, y_prev = carry  # S_{i-1}^-1 U_{i-1} and S_{i-1}^-1 y_{i-1}
+        g_prev, w_prev = carry  # S_{i-1}^-1 (coupling to i) and S_{i-1}^-1 y_{i-1}, per lane
         d_i, lo_i, up_i, r_i = x
-        s_i = _sym(d_i - lo_i @ s_prev)
-        y_i = r_i - lo_i @ y_prev
-        lf = _chol(s_i)
-        z = _chol_solve(lf, jnp.concatenate([up_i, y_i], -1))
-        return (z[:, :b], z[:, b:]), (z[:, :b], z[:, b:])
+        s_i = _sym(d_i - _mm(lo_i, g_prev))
+        z = _chol_solve(_chol(s_i), jnp.concatenate([up_i, r_i - _mm(lo_i, w_prev)], -1))
+        out = (z[..., :b], z[..., b:])
+        return out, out
 
-    init = (zero, jnp.zeros(rhs.shape[1:], rhs.dtype))
-    _, (g, w) = jax.lax.scan(fwd, init, (diag, lo, up, rhs))  # g_i = S_i^-1 U_i, w_i = S_i^-1 y_i
+    init = (jnp.zeros((2, b, b), diag.dtype), jnp.zeros((2, b, k), rhs.dtype))
+    (g_h, w_h), (g, w) = jax.lax.scan(fwd, init, xs, unroll=SCAN_UNROLL)
+    s_mid = _sym(diag[h] - _mm(up_t[h - 1], g_h[0]) - _mm(upper[h], g_h[1]))
+    x_mid = _spd_solve(s_mid, rhs[h] - _mm(up_t[h - 1], w_h[0]) - _mm(upper[h], w_h[1]))
 
     def bwd(x_next, gw):
         g_i, w_i = gw
-        x_i = w_i - g_i @ x_next
+        x_i = w_i - _mm(g_i, x_next)
         return x_i, x_i
 
-    _, x = jax.lax.scan(bwd, jnp.zeros(rhs.shape[1:], rhs.dtype), (g, w), reverse=True)
-    return x
+    _, x = jax.lax.scan(bwd, jnp.stack([x_mid, x_mid]), (g, w), reverse=True, unroll=SCAN_UNROLL)
+    return jnp.concatenate([x[:, 0], x_mid[None], x[::-1, 1]], 0)[:n]
+
+
+THOMAS_BLOCKS = 12
+"""`_reduce_solve` halves a system by odd-even reduction while it has more blocks than this, then
+runs the Thomas scan. Measured on a 2-core CPU, N = 46, per solve: 15 us (Thomas alone), 11 us
+(one halving), 7 us (two: 12 blocks left), 6.3 us (three)."""
+
+
+def _reduce_solve(diag, upper, rhs):
+    """Block odd-even (cyclic) reduction: eliminate the odd blocks (one batched 3x3 solve for all
+    of them: the Schur complement of an SPD matrix is SPD), solve the half-size system of the
+    even blocks the same way, and back-substitute the odd ones. O(N) work; the levels run while
+    the system has more than `THOMAS_BLOCKS` blocks, the rest is `_block_thomas`."""
+    n, b, k = diag.shape[0], diag.shape[-1], rhs.shape[-1]
+    if n <= THOMAS_BLOCKS:
+        return _block_thomas(diag, upper, rhs)
+    if n % 2 == 0:  # an odd count with a decoupled identity block: the last block is even
+        diag = jnp.concatenate([diag, jnp.eye(b, dtype=diag.dtype)[None]], 0)
+        upper = jnp.concatenate([upper, jnp.zeros((1, b, b), upper.dtype)], 0)
+        rhs = jnp.concatenate([rhs, jnp.zeros((1, b, k), rhs.dtype)], 0)
+    u_eo, u_oe = upper[0::2], upper[1::2]  # H[2j, 2j+1] and H[2j+1, 2j+2]
+    u_eo_t, u_oe_t = jnp.swapaxes(u_eo, -1, -2), jnp.swapaxes(u_oe, -1, -2)
+    z = _chol_solve(_chol(diag[1::2]), jnp.concatenate([u_eo_t, u_oe, rhs[1::2]], -1))
+    a, c, y = z[..., :b], z[..., b : 2 * b], z[..., 2 * b :]  # D_o^-1 [H[o, o-1], H[o, o+1], r_o]
+    zb, zr = jnp.zeros((1, b, b), diag.dtype), jnp.zeros((1, b, k), rhs.dtype)
+    d2 = _sym(diag[0::2] - jnp.concatenate([_mm(u_eo, a), zb]) - jnp.concatenate([zb, _mm(u_oe_t, c)]))
+    r2 = rhs[0::2] - jnp.concatenate([_mm(u_eo, y), zr]) - jnp.concatenate([zr, _mm(u_oe_t, y)])
+    x_e = _reduce_solve(d2, -_mm(u_eo, c), r2)
+    x_o = y - _mm(a, x_e[:-1]) - _mm(c, x_e[1:])
+    x = jnp.concatenate([jnp.stack([x_e[:-1], x_o], 1).reshape(-1, b, k), x_e[-1:]], 0)
+    return x[:n]
 
 
 def tridiag_solve(diag, upper, rhs, method: str = AUTO):
@@ -131,7 +192,8 @@ def tridiag_solve(diag, upper, rhs, method: str = AUTO):
     diag: (N, b, b) diagonal blocks H[i, i]; upper: (N - 1, b, b) blocks H[i, i + 1] (H[i + 1, i]
     is its transpose); rhs: (N, b) or (N, b, k). Returns x with rhs's shape. `method`: "pcr"
     (parallel cyclic reduction, ceil(log2 N) levels of batched b x b solves: few kernels on a GPU),
-    "scan" (block Thomas, a sequential scan over N) or "auto" (`resolve_method`). Both are plain
+    "scan" (odd-even reduction while more than `THOMAS_BLOCKS` blocks are left, then a two-lane
+    block Thomas scan of ceil(N' / 2) steps) or "auto" (`resolve_method`). Both are plain
     jnp ops (jit, vmap); the reverse-mode derivative is the adjoint solve (custom VJP; diag blocks
     must be symmetric, as H is; forward-mode jvp is not defined).
     """
@@ -155,7 +217,7 @@ def tridiag_solve(diag, upper, rhs, method: str = AUTO):
 def _solve(method, diag, upper, r):
     """x = H^-1 r, with the adjoint of a symmetric solve (one more solve, no autodiff through the
     elimination: smaller reverse-mode programs, faster to compile and to run)."""
-    return _pcr(diag, upper, r) if method == "pcr" else _block_thomas(diag, upper, r)
+    return _pcr(diag, upper, r) if method == "pcr" else _reduce_solve(diag, upper, r)
 
 
 def _solve_fwd(method, diag, upper, r):
