@@ -221,6 +221,7 @@ class SimRig:
     def clear_bed(self) -> None:
         """Remove the print: a fresh, empty strand at the current tip (the operator's job)."""
         self.state = _init(self.sim, self.pla, jnp.asarray(self.tip, jnp.float32))
+        self.held_s = 0.0
 
     def wait(self, seconds: float) -> None:
         """Let time pass, not extruding: the strand cools; the nozzle holds the tip until

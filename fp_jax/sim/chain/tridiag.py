@@ -105,9 +105,11 @@ def _mm(a, b):
     return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
 
 
-SCAN_UNROLL = 2
-"""Steps of the block Thomas sweeps per loop iteration (`lax.scan` unroll): measured on a 2-core
-CPU, N = 46, one right-hand side, per solve: 20 us (1), 15 us (2), 14 us (3), compile rising."""
+SCAN_UNROLL = 1
+"""Steps of the block Thomas sweeps per loop iteration (`lax.scan` unroll). Measured on a 2-core
+CPU, the semicircle's 10-move print (N = 46, two halvings, then 12 blocks): unroll 2 runs it in
+0.664 s against 0.679 s and compiles in the same 7.5 s; without the halvings (46 blocks), 0.699
+against 0.736 s for 1.2 s more compile."""
 
 
 def _block_thomas(diag, upper, rhs):
@@ -158,7 +160,9 @@ def _block_thomas(diag, upper, rhs):
 THOMAS_BLOCKS = 12
 """`_reduce_solve` halves a system by odd-even reduction while it has more blocks than this, then
 runs the Thomas scan. Measured on a 2-core CPU, N = 46, per solve: 15 us (Thomas alone), 11 us
-(one halving), 7 us (two: 12 blocks left), 6.3 us (three)."""
+(one halving), 7 us (two: 12 blocks left), 6.3 us (three). Each halving adds to the program: the
+semicircle's 10-move print compiles in 6.1 s (no halving), 6.8 s (one), 7.5 s (two) and runs in
+0.736, 0.710, 0.679 s."""
 
 
 def _reduce_solve(diag, upper, rhs):
