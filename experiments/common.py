@@ -201,20 +201,21 @@ def run(cfg: ExperimentConfig) -> dict:
     print(f"[{name}] compiled in {t_compile:.0f} s; training", flush=True)
     progress.start()
     ts, per_episode = init_p(keys), []
-    # the training runs on one core: the feedforward print (independent of it) and the GIFs'
-    # replay program run beside it, in a thread
+    # the training runs on one core: the feedforward print (independent of it), the GIFs' replay
+    # program and the first episode's GIF run beside it, in a thread
     pool = concurrent.futures.ThreadPoolExecutor(1)
     # (a copy made here, before the first episode donates ts)
     ff_eval = pool.submit(noise_free_feedforward, env, episode_p, jax.tree_util.tree_map(jnp.copy, ts), cfg.hyper)
-    replay = None
+    replay, gifs = None, []
     if cfg.video:
         from fp_jax.report import video
 
         replay = pool.submit(video.replay_program, env, params)
-    pool.shutdown(wait=False)
     for e in range(cfg.episodes):
         ts, m = episode_p(ts, cfg.hyper)
         per_episode.append(m)
+        if e == 0 and cfg.video:
+            gifs.append(pool.submit(episode_gif, out, env, params, m["actions"][0], 1, replay))
         progress(np.full(cfg.seeds, e + 1), *(m[f] for f in FIELDS))
     metrics = jax.tree_util.tree_map(lambda *x: jnp.stack(x, 1), *per_episode)  # (seeds, episodes, ...)
     g_corr, g_dev, g_div = noise_free_episodes(env, episode_p, jax.tree_util.tree_map(jnp.copy, ts), cfg.hyper)
@@ -251,7 +252,12 @@ def run(cfg: ExperimentConfig) -> dict:
         "max_gap_m": float(np.max(info["max_gap"])),
     }
     (out / "metrics.json").write_text(json.dumps(summary, indent=2))
-    write_figures(out, cfg, env, params, metrics, rewards, replay.result() if replay is not None else None)
+    if cfg.video and cfg.episodes > 1:  # the last episode's GIF, beside the figures
+        gifs.append(pool.submit(episode_gif, out, env, params, metrics["actions"][0, -1], cfg.episodes, replay))
+    write_figures(out, cfg, env, params, metrics, rewards, gifs=False)
+    for g in gifs:
+        g.result()  # (raises what a GIF job raised)
+    pool.shutdown()
     from fp_jax.hardware import loop
 
     shutil.rmtree(out / "policy", ignore_errors=True)
@@ -268,10 +274,21 @@ def run(cfg: ExperimentConfig) -> dict:
     return summary
 
 
-def write_figures(out: Path, cfg: ExperimentConfig, env, params, metrics, rewards, replay=None):
-    """reward_curve.png, episodes.png (seed 0, episodes 1, 2, 5, 10) and the GIFs (`replay`: a
-    `video.replay_program` of (env, params), else compiled here)."""
-    from fp_jax.report import figures, video
+def episode_gif(out: Path, env, params, actions, episode: int, replay=None):
+    """print_episode_<episode>.gif of seed 0's `actions` (n_steps, 3); `replay`: a
+    `video.replay_program` of (env, params) or a future of one, else compiled here."""
+    from fp_jax.report import video
+
+    if isinstance(replay, concurrent.futures.Future):
+        replay = replay.result()
+    return video.write_gif(out / f"print_episode_{episode}.gif", env, params, np.asarray(actions),
+                           label=f"{env.curve.name} ep {episode}", replay=replay)
+
+
+def write_figures(out: Path, cfg: ExperimentConfig, env, params, metrics, rewards, replay=None, gifs=True):
+    """reward_curve.png, episodes.png (seed 0, episodes 1, 2, 5, 10) and, with `gifs`, the GIFs of
+    the first and last episodes (`episode_gif`)."""
+    from fp_jax.report import figures
 
     figures.reward_curve(out / "reward_curve.png", rewards, f"{env.curve.name}: training episodes")
     info = metrics["final_info"]
@@ -282,10 +299,9 @@ def write_figures(out: Path, cfg: ExperimentConfig, env, params, metrics, reward
                      "radius": np.asarray(info["radius"][0, e - 1]), "mask": np.asarray(info["mask"][0, e - 1]),
                      "tip": act[:2], "actions": np.asarray(metrics["applied_actions"][0, e - 1])})
     figures.episode_rows(out / "episodes.png", env, params, rows)
-    if cfg.video:
+    if cfg.video and gifs:
         for e in sorted({1, cfg.episodes}):
-            video.write_gif(out / f"print_episode_{e}.gif", env, params, np.asarray(metrics["actions"][0, e - 1]),
-                            label=f"{env.curve.name} ep {e}", replay=replay)
+            episode_gif(out, env, params, metrics["actions"][0, e - 1], e, replay)
 
 
 def main(task: str, description: str | None = None, argv=None):

@@ -158,14 +158,20 @@ def test_experiment_entry_point_trains_ddpg_and_compares_noise_free_prints(tiny,
     """The quick start's path (`--method ddpg`, the default): 2 seeds trained in one program, whose
     episode program (no exploration, no updates) then prints the seeds' noise-free policies and
     the feedforward; seed 0's row is its saved policy printed on its own by `rollout.rollout`,
-    and the feedforward row that policy with its correction scale at 0."""
+    and the feedforward row that policy with its correction scale at 0. The GIFs of the first
+    and the last episode are written beside the training and the figures (a thread)."""
     from experiments import common
     from fp_jax.task import rollout
 
     _, csv, _ = tiny
-    argv = ["--curve-points", str(csv), "--episodes", "2", "--n-steps", "3", "--seeds", "2", "--no-video",
+    argv = ["--curve-points", str(csv), "--episodes", "2", "--n-steps", "3", "--seeds", "2",
             "--out", str(tmp_path / "exp")]
     common.main("straight_line", argv=argv)
+    from PIL import Image
+
+    for e in (1, 2):  # seed 0's first and last print, through the settle
+        with Image.open(tmp_path / "exp" / f"print_episode_{e}.gif") as gif:
+            assert gif.n_frames > 10 and gif.size == (200, 200)
     out = capsys.readouterr().out
     assert "noise-free, settled shape: feedforward" in out and "learned policy" in out
     m = json.loads((tmp_path / "exp" / "metrics.json").read_text())
