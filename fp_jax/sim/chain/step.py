@@ -19,6 +19,8 @@ passed through unchanged (never materialised in the step); `Rows.dense` rebuilds
 
 from __future__ import annotations
 
+from typing import NamedTuple
+
 import jax
 import jax.numpy as jnp
 import mujoco
@@ -117,6 +119,21 @@ def _finish(m, d, j: Rows, pos_aref, k, b, imp, r, margin, frictionloss):
                           efc_frictionloss=frictionloss)
 
 
+class _Part(NamedTuple):
+    """One row type's constraint rows: per row (vals (r, 2, 3), pos_aref, margin, frictionloss),
+    the rows per constraint, and per constraint (pos_imp, invweight, solref (c, 2), solimp (c, 5))."""
+
+    vals: jax.Array
+    pos_aref: jax.Array
+    margin: jax.Array
+    frictionloss: jax.Array
+    rows_per: int
+    pos_imp: jax.Array
+    invweight: jax.Array
+    solref: jax.Array
+    solimp: jax.Array
+
+
 def make_constraint(m, d, lay=None):
     """`constraint.make_constraint` for the rows `validate` admits (connect equalities, then
     frictionless and condim-3 pyramidal contacts, in MJX's order and with MJX's masking of
@@ -124,9 +141,7 @@ def make_constraint(m, d, lay=None):
     efc_frictionloss set, J as `Rows`). P.impl(d).efc_J is left as it came in (not materialised)."""
     lay = layout(m) if lay is None else lay
     dt = d.qpos.dtype
-    # per part: (vals (r,2,3), pos_aref (r,), margin (r,), frictionloss (r,), rows per constraint,
-    # then per constraint: pos_imp, invweight, solref (c,2), solimp (c,5))
-    parts = []
+    parts = []  # _Part per row type
 
     c = lay["connect"]
     if c["eq"].size:
@@ -145,7 +160,7 @@ def make_constraint(m, d, lay=None):
         invw = m.body_invweight0[c["b1"], 0] + m.body_invweight0[c["b2"], 0]
         a3 = active[:, None]
         mask = lambda x: x * active.reshape((-1,) + (1,) * (x.ndim - 1))
-        parts.append((
+        parts.append(_Part(
             (vals * a3[:, :, None, None]).reshape(-1, 2, BLOCK),
             (pos * a3).reshape(-1), jnp.zeros(3 * eq.size, dt), jnp.zeros(3 * eq.size, dt), 3,
             mask(pos_imp), mask(invw), mask(m.eq_solref[eq]), mask(m.eq_solimp[eq]),
@@ -177,7 +192,7 @@ def make_constraint(m, d, lay=None):
             invw = invw * 2 * f0 * f0 / m.opt.impratio
         nr = j.shape[1]
         rep = lambda x, nr=nr: jnp.repeat(x, nr, axis=0)
-        parts.append((
+        parts.append(_Part(
             (j * active[:, None, None, None]).reshape(-1, 2, BLOCK),
             rep(pos * active), rep(margin_c), jnp.zeros(nr * sel.size, dt), nr,
             pos, invw, solref, solimp,
@@ -185,14 +200,15 @@ def make_constraint(m, d, lay=None):
 
     if not parts:
         return d, Rows(vals=jnp.zeros((0, 2, BLOCK), dt), first=(), nv=int(m.nv))
-    cat = [jnp.concatenate(x) for x in zip(*(p[:4] for p in parts))]
-    if cat[0].shape[0] != int(P.impl(d).nefc):
-        raise ValueError(f"chain_solver: built {cat[0].shape[0]} constraint rows, MJX's data has nefc="
+    vals, pos_aref, margin, frictionloss = (jnp.concatenate(x) for x in zip(*(p[:4] for p in parts)))
+    if vals.shape[0] != int(P.impl(d).nefc):
+        raise ValueError(f"chain_solver: built {vals.shape[0]} constraint rows, MJX's data has nefc="
                          f"{int(P.impl(d).nefc)} (a row type the compressed path does not know)")
-    kbir = [jnp.concatenate([jnp.repeat(x, p[4], axis=0) for p, x in zip(parts, xs)])
-            for xs in zip(*(_impedance(m, *p[5:]) for p in parts))]
-    rows = Rows(vals=cat[0], first=tuple(int(v) for v in lay["first"]), nv=int(m.nv))
-    return _finish(m, d, rows, cat[1], *kbir, *cat[2:]), rows
+    # (k, b, imp, r) per constraint, repeated to its rows
+    per_c = [_impedance(m, p.pos_imp, p.invweight, p.solref, p.solimp) for p in parts]
+    kbir = [jnp.concatenate([jnp.repeat(x[i], p.rows_per, axis=0) for p, x in zip(parts, per_c)]) for i in range(4)]
+    rows = Rows(vals=vals, first=tuple(int(v) for v in lay["first"]), nv=int(m.nv))
+    return _finish(m, d, rows, pos_aref, *kbir, margin, frictionloss), rows
 
 
 def fwd_position(m, d, lay=None):

@@ -1,0 +1,120 @@
+"""Compile and run time of the semicircle's noise-free feedforward print (10 moves, its N) under
+the CPU choices of the chain solver's block solve and of XLA's YNNPACK fusions.
+
+A variant is "halve_above,unroll,max_runs": `tridiag.THOMAS_BLOCKS` (odd-even halvings run while
+more blocks are left; a large value: none), `tridiag.SCAN_UNROLL` (the Thomas scan's unroll) and
+`static_index.MAX_RUNS` (-1: plain gathers and scatters instead of static slices). The variants
+of one YNNPACK setting run in one process (fresh traces, no persistent cache), interleaved over
+`--repeats` rounds (the best run counts); each setting in its own process, since XLA reads its
+flags once.
+
+    python -m benchmarks.cpu_solve [--out runs/bench_cpu_solve] [--ynn off on]
+
+Writes <out>/cpu_solve.json (machine, command, one row per setting and variant) and a table.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import subprocess
+import sys
+import time
+
+from experiments.cli import parse, run_dir
+
+YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
+
+
+@dataclasses.dataclass(frozen=True)
+class SolveBenchConfig:
+    """Which variants to time and where the results go."""
+
+    variants: tuple[str, ...] = ("1000,1,-1", "1000,1,24", "24,1,24", "12,1,24", "12,2,24", "1000,2,24")
+    ynn: tuple[str, ...] = ("off", "on")  # XLA's YNNPACK fusions (off: fp_jax's default)
+    task: str = "semicircle"
+    repeats: int = 4  # interleaved rounds of runs (the best is reported)
+    out: str | None = None  # run directory (default runs/bench_cpu_solve)
+
+    def check(self):
+        """ValueError naming the flag of the first bad setting; returns self."""
+        for v in self.variants:
+            parts = v.split(",")
+            if len(parts) != 3 or not all(p.lstrip("-").isdigit() for p in parts) or int(parts[0]) < 1 \\
+                    or int(parts[1]) < 1:
+                raise ValueError(f"--variants: each is 'halve_above,unroll,max_runs' (ints, the first two >= 1), "
+                                 f"got {v!r}")
+        if not self.ynn or any(y not in ("on", "off") for y in self.ynn):
+            raise ValueError(f"--ynn must be among on, off, got {self.ynn}")
+        if self.repeats < 1:
+            raise ValueError("need --repeats >= 1")
+        return self
+
+
+def measure(task: str, variants, repeats: int) -> list[dict]:
+    """Each variant's compile and best run in this process (its XLA flags are already set)."""
+    import jax
+    import numpy as np
+
+    from fp_jax.sim.chain import static_index, tridiag
+    from fp_jax.task import rollout
+    from fp_jax.task.tasks import TASKS
+
+    env = TASKS[task].env(n_steps=10)
+    params = env.make_params()
+    progs = []
+    for v in variants:
+        halve, unroll, runs = (int(p) for p in v.split(","))
+        tridiag.THOMAS_BLOCKS, tridiag.SCAN_UNROLL, static_index.MAX_RUNS = halve, unroll, runs
+
+        def run(p):  # a new function per variant: a fresh trace under the constants above
+            s, tr = rollout.rollout(env, p, rollout.feedforward_policy(env))
+            return tr.reward, s.strand.time
+
+        t0 = time.perf_counter()
+        prog = jax.jit(run).lower(params).compile()
+        compile_s = time.perf_counter() - t0
+        reward, sim_s = jax.block_until_ready(prog(params))
+        progs.append({"variant": v, "compile_s": compile_s, "runs": [], "simulated_s": float(sim_s),
+                      "reward_sum": float(np.sum(reward)), "fusions": prog.as_text().count(" fusion("), "_p": prog})
+    for _ in range(repeats):
+        for row in progs:
+            t = time.perf_counter()
+            jax.block_until_ready(row["_p"](params))
+            row["runs"].append(time.perf_counter() - t)
+    return [{k: v for k, v in row.items() if k != "_p"} | {"run_s_best": min(row["runs"])} for row in progs]
+
+
+def main(argv=None):
+    args = parse(SolveBenchConfig(), argv, __doc__.splitlines()[0]).check()
+    out = run_dir(args.out, "bench_cpu_solve") / "cpu_solve.json"
+    from fp_jax.report.machine import command, machine
+
+    rows = []
+    for ynn in args.ynn:
+        env = dict(os.environ, JAX_PLATFORMS="cpu")
+        if ynn == "on":  # fp_jax's other defaults, without the YNNPACK flag
+            env["FP_JAX_XLA_DEFAULTS"] = "0"
+            env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(YNN_OFF[:-1]))
+            env["XLA_FLAGS"] += " --xla_cpu_use_fusion_emitters=false"
+        code = (f"import json; from benchmarks.cpu_solve import measure; "
+                f"print('RESULT', json.dumps(measure({args.task!r}, {list(args.variants)!r}, {args.repeats})))")
+        res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
+        line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
+        if res.returncode or not line:
+            raise RuntimeError(f"YNNPACK {ynn}: the measuring process failed:\n{res.stderr[-3000:]}")
+        for row in json.loads(line[0][7:]):
+            rows.append({"ynn": ynn, **row})
+            print(f"YNNPACK {ynn:3s} variant {row['variant']:10s}: compile {row['compile_s']:5.2f} s, run "
+                  f"{row['run_s_best']:.3f} s ({row['simulated_s']:.2f} s simulated, {row['fusions']} fusions)",
+                  flush=True)
+    result = {"machine": machine(), "command": command("benchmarks.cpu_solve", argv), "config": dataclasses.asdict(args),
+              "rows": rows}
+    out.write_text(json.dumps(result, indent=2))
+    print(f"wrote {out}")
+    return result
+
+
+if __name__ == "__main__":
+    main()
