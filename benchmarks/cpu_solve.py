@@ -5,8 +5,9 @@ A variant is "halve_above,unroll,max_runs": `tridiag.THOMAS_BLOCKS` (odd-even ha
 more blocks are left; a large value: none), `tridiag.SCAN_UNROLL` (the Thomas scan's unroll) and
 `static_index.MAX_RUNS` (-1: plain gathers and scatters instead of static slices). The variants
 of one YNNPACK setting run in one process (fresh traces, no persistent cache), interleaved over
-`--repeats` rounds (the best run counts); each setting in its own process, since XLA reads its
-flags once.
+`--repeats` runs (the best counts); each setting in its own process, since XLA reads its flags
+once, and the settings' processes alternate `--rounds` times (the machine's speed drifts: the best
+compile and run of a variant over its rounds are reported).
 
     python -m benchmarks.cpu_solve [--out runs/bench_cpu_solve] [--ynn off on]
 
@@ -31,24 +32,25 @@ YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
 class SolveBenchConfig:
     """Which variants to time and where the results go."""
 
-    variants: tuple[str, ...] = ("1000,1,-1", "1000,1,24", "24,1,24", "12,1,24", "12,2,24", "1000,2,24")
+    variants: tuple[str, ...] = ("1000,1,-1", "1000,1,24", "24,1,24", "12,1,24")
     ynn: tuple[str, ...] = ("off", "on")  # XLA's YNNPACK fusions (off: fp_jax's default)
     task: str = "semicircle"
-    repeats: int = 4  # interleaved rounds of runs (the best is reported)
+    repeats: int = 4  # interleaved rounds of runs within a process (the best is reported)
+    rounds: int = 2  # processes per YNNPACK setting, alternating between the settings (the best counts)
     out: str | None = None  # run directory (default runs/bench_cpu_solve)
 
     def check(self):
         """ValueError naming the flag of the first bad setting; returns self."""
         for v in self.variants:
             parts = v.split(",")
-            if len(parts) != 3 or not all(p.lstrip("-").isdigit() for p in parts) or int(parts[0]) < 1 \\
+            if len(parts) != 3 or not all(p.lstrip("-").isdigit() for p in parts) or int(parts[0]) < 1 \
                     or int(parts[1]) < 1:
                 raise ValueError(f"--variants: each is 'halve_above,unroll,max_runs' (ints, the first two >= 1), "
                                  f"got {v!r}")
         if not self.ynn or any(y not in ("on", "off") for y in self.ynn):
             raise ValueError(f"--ynn must be among on, off, got {self.ynn}")
-        if self.repeats < 1:
-            raise ValueError("need --repeats >= 1")
+        if self.repeats < 1 or self.rounds < 1:
+            raise ValueError("need --repeats >= 1 and --rounds >= 1")
         return self
 
 
@@ -86,29 +88,40 @@ def measure(task: str, variants, repeats: int) -> list[dict]:
     return [{k: v for k, v in row.items() if k != "_p"} | {"run_s_best": min(row["runs"])} for row in progs]
 
 
+def _measure_in_process(args, ynn: str) -> list[dict]:
+    """`measure` in a new process with XLA's YNNPACK fusions `ynn` ("on": XLA's default)."""
+    env = dict(os.environ, JAX_PLATFORMS="cpu")
+    if ynn == "on":  # fp_jax's other defaults, without the YNNPACK flag
+        env["FP_JAX_XLA_DEFAULTS"] = "0"
+        kept = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(YNN_OFF[:-1])]
+        env["XLA_FLAGS"] = " ".join(kept + ["--xla_cpu_use_fusion_emitters=false"])
+    code = (f"import json; from benchmarks.cpu_solve import measure; "
+            f"print('RESULT', json.dumps(measure({args.task!r}, {list(args.variants)!r}, {args.repeats})))")
+    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
+    line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
+    if res.returncode or not line:
+        raise RuntimeError(f"YNNPACK {ynn}: the measuring process failed:\n{res.stderr[-3000:]}")
+    return json.loads(line[0][7:])
+
+
 def main(argv=None):
     args = parse(SolveBenchConfig(), argv, __doc__.splitlines()[0]).check()
     out = run_dir(args.out, "bench_cpu_solve") / "cpu_solve.json"
     from fp_jax.report.machine import command, machine
 
-    rows = []
-    for ynn in args.ynn:
-        env = dict(os.environ, JAX_PLATFORMS="cpu")
-        if ynn == "on":  # fp_jax's other defaults, without the YNNPACK flag
-            env["FP_JAX_XLA_DEFAULTS"] = "0"
-            env["XLA_FLAGS"] = " ".join(f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(YNN_OFF[:-1]))
-            env["XLA_FLAGS"] += " --xla_cpu_use_fusion_emitters=false"
-        code = (f"import json; from benchmarks.cpu_solve import measure; "
-                f"print('RESULT', json.dumps(measure({args.task!r}, {list(args.variants)!r}, {args.repeats})))")
-        res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
-        line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
-        if res.returncode or not line:
-            raise RuntimeError(f"YNNPACK {ynn}: the measuring process failed:\n{res.stderr[-3000:]}")
-        for row in json.loads(line[0][7:]):
-            rows.append({"ynn": ynn, **row})
-            print(f"YNNPACK {ynn:3s} variant {row['variant']:10s}: compile {row['compile_s']:5.2f} s, run "
-                  f"{row['run_s_best']:.3f} s ({row['simulated_s']:.2f} s simulated, {row['fusions']} fusions)",
-                  flush=True)
+    best = {}
+    for _ in range(args.rounds):
+        for ynn in args.ynn:
+            for row in _measure_in_process(args, ynn):
+                key = (ynn, row["variant"])
+                if key in best:
+                    row = row | {k: min(row[k], best[key][k]) for k in ("compile_s", "run_s_best")}
+                    row["runs"] = best[key]["runs"] + row["runs"]
+                best[key] = row
+    rows = [{"ynn": ynn, **row} for (ynn, _), row in best.items()]
+    for row in rows:
+        print(f"YNNPACK {row['ynn']:3s} variant {row['variant']:10s}: compile {row['compile_s']:5.2f} s, run "
+              f"{row['run_s_best']:.3f} s ({row['simulated_s']:.2f} s simulated, {row['fusions']} fusions)", flush=True)
     result = {"machine": machine(), "command": command("benchmarks.cpu_solve", argv), "config": dataclasses.asdict(args),
               "rows": rows}
     out.write_text(json.dumps(result, indent=2))
