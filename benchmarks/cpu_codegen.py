@@ -16,12 +16,10 @@ Writes <out>/cpu_codegen.json (machine, command, one row per configuration) and 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
-import subprocess
-import sys
 import time
 
+from benchmarks.subprocess_measure import measure_in_process, write_result
 from experiments.cli import parse, run_dir
 
 
@@ -104,31 +102,22 @@ def measure(task: str, tridiag: str, repeats: int, grad_substeps: int) -> dict:
 def main(argv=None):
     args = parse(CodegenBenchConfig(), argv, __doc__.splitlines()[0]).check()
     out = run_dir(args.out, "bench_cpu_codegen") / "cpu_codegen.json"
-    from fp_jax.report.machine import command, machine
-
     rows = []
     for emit in args.fusion_emitters:
         for tri in args.tridiag:
             env = dict(os.environ, JAX_PLATFORMS="cpu", FP_JAX_XLA_DEFAULTS="0" if emit == "on" else "1")
             flags = env.get("XLA_FLAGS", "").replace("--xla_cpu_use_fusion_emitters=false", "").strip()
             env["XLA_FLAGS"] = flags
-            code = (f"import json; from benchmarks.cpu_codegen import measure; "
-                    f"print('RESULT', json.dumps(measure({args.task!r}, {tri!r}, {args.repeats}, {args.grad_substeps})))")
-            res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
-            line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
-            if res.returncode or not line:
-                raise RuntimeError(f"tridiag={tri} fusion emitters {emit}: the measuring process failed:\n{res.stderr[-3000:]}")
-            row = {"tridiag": tri, "fusion_emitters": emit, **json.loads(line[0][7:])}
+            row = {"tridiag": tri, "fusion_emitters": emit,
+                   **measure_in_process("benchmarks.cpu_codegen",
+                                        f"measure({args.task!r}, {tri!r}, {args.repeats}, {args.grad_substeps})",
+                                        env, f"tridiag={tri} fusion emitters {emit}")}
             rows.append(row)
             p, g = row["print"], row["reverse"]
             print(f"tridiag {tri:4s} fusion emitters {emit:3s}: print lower {p['lower_s']:4.1f} s compile "
                   f"{p['compile_s']:5.1f} s run {p['run_s_best']:5.2f} s ({p['fusions']} fusions); reverse lower "
                   f"{g['lower_s']:4.1f} s compile {g['compile_s']:5.1f} s ({g['fusions']} fusions)", flush=True)
-    result = {"machine": machine(), "command": command("benchmarks.cpu_codegen", argv), "config": dataclasses.asdict(args),
-              "rows": rows}
-    out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {out}")
-    return result
+    return write_result(out, "benchmarks.cpu_codegen", argv, dataclasses.asdict(args), rows)
 
 
 if __name__ == "__main__":

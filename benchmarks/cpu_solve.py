@@ -17,12 +17,10 @@ Writes <out>/cpu_solve.json (machine, command, one row per setting and variant) 
 from __future__ import annotations
 
 import dataclasses
-import json
 import os
-import subprocess
-import sys
 import time
 
+from benchmarks.subprocess_measure import measure_in_process, write_result
 from experiments.cli import parse, run_dir
 
 YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
@@ -95,20 +93,13 @@ def _measure_in_process(args, ynn: str) -> list[dict]:
         env["FP_JAX_XLA_DEFAULTS"] = "0"
         kept = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(YNN_OFF[:-1])]
         env["XLA_FLAGS"] = " ".join(kept + ["--xla_cpu_use_fusion_emitters=false"])
-    code = (f"import json; from benchmarks.cpu_solve import measure; "
-            f"print('RESULT', json.dumps(measure({args.task!r}, {list(args.variants)!r}, {args.repeats})))")
-    res = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True, check=False)
-    line = [ln for ln in res.stdout.splitlines() if ln.startswith("RESULT ")]
-    if res.returncode or not line:
-        raise RuntimeError(f"YNNPACK {ynn}: the measuring process failed:\n{res.stderr[-3000:]}")
-    return json.loads(line[0][7:])
+    return measure_in_process("benchmarks.cpu_solve", f"measure({args.task!r}, {list(args.variants)!r}, {args.repeats})",
+                              env, f"YNNPACK {ynn}")
 
 
 def main(argv=None):
     args = parse(SolveBenchConfig(), argv, __doc__.splitlines()[0]).check()
     out = run_dir(args.out, "bench_cpu_solve") / "cpu_solve.json"
-    from fp_jax.report.machine import command, machine
-
     best = {}
     for _ in range(args.rounds):
         for ynn in args.ynn:
@@ -122,11 +113,7 @@ def main(argv=None):
     for row in rows:
         print(f"YNNPACK {row['ynn']:3s} variant {row['variant']:10s}: compile {row['compile_s']:5.2f} s, run "
               f"{row['run_s_best']:.3f} s ({row['simulated_s']:.2f} s simulated, {row['fusions']} fusions)", flush=True)
-    result = {"machine": machine(), "command": command("benchmarks.cpu_solve", argv), "config": dataclasses.asdict(args),
-              "rows": rows}
-    out.write_text(json.dumps(result, indent=2))
-    print(f"wrote {out}")
-    return result
+    return write_result(out, "benchmarks.cpu_solve", argv, dataclasses.asdict(args), rows)
 
 
 if __name__ == "__main__":

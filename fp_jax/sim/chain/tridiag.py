@@ -18,10 +18,8 @@ AUTO = "auto"
 def resolve_method(method: str = AUTO) -> str:
     """The solve `method` names: "pcr", "scan", or "auto" = "scan" on a CPU backend and "pcr" on
     an accelerator (the default backend at trace time). On a CPU the scan's O(N) work beats PCR's
-    O(N log N) and its program is smaller (PCR unrolls all its levels): on a 2-core CPU the
-    semicircle's 10-move print (N = 46) compiled in 7.0 s instead of 9.0 s and ran in 1.06 s
-    instead of 1.42 s with a one-way scan (`benchmarks.cpu_codegen`); one solve of N = 46 takes
-    7 us against PCR's 45 us (`_reduce_solve`). On a GPU every sequential step is a kernel launch,
+    O(N log N) and its program is smaller (PCR unrolls all its levels): one solve of N = 46 takes
+    7 us against PCR's 45 us on a 2-core CPU. On a GPU every sequential step is a kernel launch,
     where PCR needs ceil(log2 N) levels."""
     if method == AUTO:
         return "scan" if jax.default_backend() == "cpu" else "pcr"
