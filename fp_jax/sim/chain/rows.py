@@ -3,8 +3,9 @@
 Every row of the strand's constraint Jacobian (connect equalities, contacts) and tendon
 Jacobian touches at most two neighbouring bodies, so J is stored as (r, 2, 3) values plus a
 static first-body index known from the model (`layout`): J x is a gather and a 6-term dot,
-J^T f a segment_sum (both by static slices: `fp_jax.sim.chain.static_index`), J^T D J a block-tridiagonal matrix (`Rows.blocks`). `validate` refuses a
-model the compressed path cannot represent, naming what is unsupported.
+J^T f a segment_sum (both as static slices: `fp_jax.sim.chain.static_index`), J^T D J a
+block-tridiagonal matrix (`Rows.blocks`). `validate` refuses a model the compressed path cannot
+represent, naming what is unsupported.
 """
 
 from __future__ import annotations
