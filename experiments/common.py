@@ -254,7 +254,7 @@ def run(cfg: ExperimentConfig) -> dict:
     (out / "metrics.json").write_text(json.dumps(summary, indent=2))
     if cfg.video and cfg.episodes > 1:  # the last episode's GIF, beside the figures
         gifs.append(pool.submit(episode_gif, out, env, params, metrics["actions"][0, -1], cfg.episodes, replay))
-    write_figures(out, cfg, env, params, metrics, rewards, gifs=False)
+    write_figures(out, cfg, env, params, metrics, rewards)
     for g in gifs:
         g.result()  # (raises what a GIF job raised)
     pool.shutdown()
@@ -285,9 +285,9 @@ def episode_gif(out: Path, env, params, actions, episode: int, replay=None):
                            label=f"{env.curve.name} ep {episode}", replay=replay)
 
 
-def write_figures(out: Path, cfg: ExperimentConfig, env, params, metrics, rewards, replay=None, gifs=True):
-    """reward_curve.png, episodes.png (seed 0, episodes 1, 2, 5, 10) and, with `gifs`, the GIFs of
-    the first and last episodes (`episode_gif`)."""
+def write_figures(out: Path, cfg: ExperimentConfig, env, params, metrics, rewards):
+    """reward_curve.png and episodes.png (seed 0, episodes 1, 2, 5, 10); the GIFs are
+    `episode_gif`'s."""
     from fp_jax.report import figures
 
     figures.reward_curve(out / "reward_curve.png", rewards, f"{env.curve.name}: training episodes")
@@ -299,9 +299,6 @@ def write_figures(out: Path, cfg: ExperimentConfig, env, params, metrics, reward
                      "radius": np.asarray(info["radius"][0, e - 1]), "mask": np.asarray(info["mask"][0, e - 1]),
                      "tip": act[:2], "actions": np.asarray(metrics["applied_actions"][0, e - 1])})
     figures.episode_rows(out / "episodes.png", env, params, rows)
-    if cfg.video and gifs:
-        for e in sorted({1, cfg.episodes}):
-            episode_gif(out, env, params, metrics["actions"][0, e - 1], e, replay)
 
 
 def main(task: str, description: str | None = None, argv=None):

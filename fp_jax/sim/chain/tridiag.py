@@ -103,6 +103,17 @@ def _mm(a, b):
     return jnp.sum(a[..., :, :, None] * b[..., None, :, :], axis=-2)
 
 
+def _pad_to_odd(diag, upper, rhs):
+    """An even-sized system with a decoupled identity block (zero coupling, zero right-hand side)
+    appended: an odd block count, the same solution in the first N blocks."""
+    if diag.shape[0] % 2:
+        return diag, upper, rhs
+    b, k = diag.shape[-1], rhs.shape[-1]
+    return (jnp.concatenate([diag, jnp.eye(b, dtype=diag.dtype)[None]], 0),
+            jnp.concatenate([upper, jnp.zeros((1, b, b), upper.dtype)], 0),
+            jnp.concatenate([rhs, jnp.zeros((1, b, k), rhs.dtype)], 0))
+
+
 SCAN_UNROLL = 1
 """Steps of the block Thomas sweeps per loop iteration (`lax.scan` unroll). Measured on a 2-core
 CPU, the semicircle's 10-move print (N = 46, two halvings, then 12 blocks): unroll 2 runs it in
@@ -118,10 +129,7 @@ def _block_thomas(diag, upper, rhs):
     n, b, k = diag.shape[0], diag.shape[-1], rhs.shape[-1]
     if n == 1:
         return _spd_solve(diag, rhs)
-    if n % 2 == 0:  # an odd count with a decoupled identity block: the lanes meet at one block
-        diag = jnp.concatenate([diag, jnp.eye(b, dtype=diag.dtype)[None]], 0)
-        upper = jnp.concatenate([upper, jnp.zeros((1, b, b), upper.dtype)], 0)
-        rhs = jnp.concatenate([rhs, jnp.zeros((1, b, k), rhs.dtype)], 0)
+    diag, upper, rhs = _pad_to_odd(diag, upper, rhs)  # the lanes meet at one middle block
     h = diag.shape[0] // 2  # the middle block; each lane holds h blocks
     zero = jnp.zeros((1, b, b), diag.dtype)
     up_t = jnp.swapaxes(upper, -1, -2)  # H[i + 1, i]
@@ -171,10 +179,7 @@ def _reduce_solve(diag, upper, rhs):
     n, b, k = diag.shape[0], diag.shape[-1], rhs.shape[-1]
     if n <= THOMAS_BLOCKS:
         return _block_thomas(diag, upper, rhs)
-    if n % 2 == 0:  # an odd count with a decoupled identity block: the last block is even
-        diag = jnp.concatenate([diag, jnp.eye(b, dtype=diag.dtype)[None]], 0)
-        upper = jnp.concatenate([upper, jnp.zeros((1, b, b), upper.dtype)], 0)
-        rhs = jnp.concatenate([rhs, jnp.zeros((1, b, k), rhs.dtype)], 0)
+    diag, upper, rhs = _pad_to_odd(diag, upper, rhs)  # the last block is even
     u_eo, u_oe = upper[0::2], upper[1::2]  # H[2j, 2j+1] and H[2j+1, 2j+2]
     u_eo_t, u_oe_t = jnp.swapaxes(u_eo, -1, -2), jnp.swapaxes(u_oe, -1, -2)
     z = _chol_solve(_chol(diag[1::2]), jnp.concatenate([u_eo_t, u_oe, rhs[1::2]], -1))
