@@ -1,8 +1,9 @@
 """Every use of MuJoCo MJX's private API (`mujoco.mjx._src`, `Data._impl`, private solver and
 collision functions) goes through this module, so an MJX upgrade has one place to check.
 
-The chain solver reuses MJX's own pipeline stages and solver pieces (kinematics, collision,
-the Newton line search, the constraint update, the integrator's `_advance`) and reads the
+The chain solver reuses MJX's own pipeline stages and solver pieces (collision, the Newton line
+search, the constraint update, the integrator's `_advance`, the smooth stages and `make_m` where
+a layout is outside `fp_jax.sim.chain.smooth`) and reads the
 `_impl` fields where MJX keeps efc/ten Jacobians and the mass matrix. These are not public and
 change between MJX releases: `check_version` refuses a version this code was not checked
 against and names what to re-check.
@@ -22,6 +23,7 @@ USED = (
     "collision_driver._numeric, _geom_groups, _COLLISION_FUNC, geom_pairs, make_condim, collision",
     "Data._impl.{M, efc_J, efc_D, efc_aref, efc_pos, efc_margin, efc_frictionloss, efc_force, nefc,"
     " contact, ten_J, ten_velocity, actuator_velocity, actuator_moment}",
+    "Data._impl.{cinert, crb} (written by fp_jax.sim.chain.smooth)",
     "Model._impl.{dof_hasfrictionloss, tendon_hasfrictionloss}, Model.opt._impl.has_fluid_params",
 )
 

@@ -8,10 +8,12 @@ blocks: the Newton Hessian H = M + J^T diag(D * active) J and qm = M - dt * qDer
 
 MJX builds J densely (nefc x nv, one `P.support.jac` over all bodies per row), multiplies with it
 densely and factorises H and qm densely (nv^3). `step` runs MJX's own pipeline where it is
-already linear (kinematics, com, crb, sparse factor_m, collision, com_vel, rne, actuation, line
-search, constraint update, warm start, `_advance`) and replaces the rest with compressed rows
-(`fp_jax.sim.chain.rows`) and block-tridiagonal solves (`fp_jax.sim.chain.tridiag`). With
-`iterations == 1` the unused final gradient update of MJX's solver body is skipped.
+already linear (sparse factor_m, collision, actuation, line search, constraint update, warm
+start, `_advance`), the chain's own one-pass smooth stages (`fp_jax.sim.chain.smooth`:
+kinematics, com, crb, com_vel, rne; MJX's where the layout is outside them) and replaces the
+rest with compressed rows (`fp_jax.sim.chain.rows`) and block-tridiagonal solves
+(`fp_jax.sim.chain.tridiag`). With `iterations == 1` the unused final gradient update of MJX's
+solver body is skipped.
 
 Same physics, same float32 arithmetic up to rounding. The dense efc_J and ten_J of the data are
 passed through unchanged (never materialised in the step); `Rows.dense` rebuilds them for checks.
@@ -28,6 +30,7 @@ import numpy as np
 from mujoco import mjx
 
 from fp_jax.sim import mjx_private as P
+from fp_jax.sim.chain import smooth as SM
 from fp_jax.sim.chain import static_index as SI
 from fp_jax.sim.chain.rows import Rows, blocks, compress, layout, validate
 from fp_jax.sim.chain.tridiag import AUTO, BLOCK, _sym, resolve_method, tridiag_solve
@@ -44,7 +47,7 @@ def _body_jac(m, d, body, point):
     body = np.asarray(body, int)
     cd = SI.take(d.cdof.reshape(nb, BLOCK, 6), np.clip(body - 1, 0, nb - 1))  # (k, 3, 6)
     offset = point - SI.take(d.subtree_com, np.asarray(m.body_rootid)[body])
-    jacp = cd[..., 3:] + jnp.cross(cd[..., :3], offset[:, None, :])
+    jacp = cd[..., 3:] + SM.cross(cd[..., :3], offset[:, None, :])
     mask = (body > 0)[:, None, None]
     return jacp * mask, cd[..., :3] * mask
 
@@ -212,14 +215,16 @@ def make_constraint(m, d, lay=None):
 
 
 def fwd_position(m, d, lay=None):
-    """`forward.fwd_position` with compressed tendon and constraint Jacobians.
+    """`forward.fwd_position` with compressed tendon and constraint Jacobians, and the chain's
+    own kinematics, com and crb stages where its layout allows (`smooth.supported`).
     Returns (d, efc rows, tendon rows)."""
     lay = layout(m) if lay is None else lay
-    d = P.smooth.kinematics(m, d)
-    d = P.smooth.com_pos(m, d)
+    own = SM.supported(m)
+    d = (SM.kinematics if own else P.smooth.kinematics)(m, d)
+    d = (SM.com_pos if own else P.smooth.com_pos)(m, d)
     d = P.smooth.camlight(m, d)
     d, ten = tendon(m, d, lay)
-    d = P.smooth.crb(m, d)
+    d = (SM.crb if own else P.smooth.crb)(m, d)
     d = tendon_armature(m, d, ten)
     d = P.smooth.factor_m(m, d)
     d = P.collision(m, d)
@@ -252,12 +257,14 @@ def passive(m, d, ten: Rows):
 
 def fwd_velocity(m, d, ten: Rows):
     """`forward.fwd_velocity`; tendon velocities and forces from the compressed ten_J. The tendon
-    bias (armature x d ten_J/dt qdot) of fixed tendons is exactly zero and skipped."""
+    bias (armature x d ten_J/dt qdot) of fixed tendons is exactly zero and skipped. com_vel and
+    rne are the chain's own where its layout allows (`smooth.supported`)."""
+    own = SM.supported(m)
     d = P.replace_impl(d, actuator_velocity=P.impl(d).actuator_moment @ d.qvel,
                        ten_velocity=ten.dot(d.qvel) if m.ntendon else P.impl(d).ten_velocity)
-    d = P.smooth.com_vel(m, d)
+    d = (SM.com_vel if own else P.smooth.com_vel)(m, d)
     d = passive(m, d, ten)
-    return P.smooth.rne(m, d)
+    return SM.rne(m, d) if own else P.smooth.rne(m, d)
 
 
 def xfrc_accumulate(m, d):
