@@ -448,11 +448,11 @@ def curvature(fit_names, fit: Fit, jac_all=None, all_names=REPORT_NAMES, cfg: Sy
     held, held_u, share = None, np.zeros_like(u), None
     if jac_all is not None and pla is None:
         raise ValueError("sysid.curvature: jac_all needs pla, the fitted plant it was taken at")
-    if jac_all is not None:
+    ja = None if jac_all is None else np.asarray(jac_all, np.float64)
+    if ja is not None:
         all_names = tuple(all_names)
         held = [n for n in all_names if n not in fit_names]
         if held:
-            ja = np.asarray(jac_all, np.float64)
             held_u, share = consider_error(ja[:, [all_names.index(n) for n in fit_names]],
                                            ja[:, [all_names.index(n) for n in held]], sigma,
                                            nuisance_spread_u(held, pla))
@@ -466,8 +466,7 @@ def curvature(fit_names, fit: Fit, jac_all=None, all_names=REPORT_NAMES, cfg: Sy
             out["fitted"][n]["std_held"] = _to_unit_std(plants.RANGES[n], value, held_u[i])[0]
             out["fitted"][n]["held_by"] = {m: _to_unit_std(plants.RANGES[n], value, share[i, j])[0]
                                            for j, m in enumerate(held)}
-    if jac_all is not None:
-        ja = np.asarray(jac_all, np.float64)
+    if ja is not None:
         info = ja.T @ ja / sigma**2
         u_all = np.asarray(to_unit(all_names, pla), np.float64)
         out["all"] = _describe(all_names, u_all, _sigma_unit(info)[0], cfg.resolution)
