@@ -18,8 +18,7 @@ import numpy as np
 
 from fp_jax.sim import mjx_private as P
 from fp_jax.sim.chain import static_index as SI
-
-BLOCK = 3  # dofs (joints) per body
+from fp_jax.sim.chain.tridiag import BLOCK  # dofs (joints) per body
 
 
 def supported(m) -> bool:
