@@ -93,3 +93,5 @@ def test_layouts_outside_the_chain_are_refused():
         '<body><joint type="hinge"/><joint type="slide"/><geom size="0.01" mass="1"/></body>'))
     for mj in (nested, mixed, free, two):
         assert not SM.supported(mjx.put_model(mj))
+        assert SM.stages(mjx.put_model(mj)) is P.smooth
+    assert SM.stages(mjx.put_model(strand_model())) is SM

@@ -12,6 +12,8 @@ and no velocity, so a body's frame before its joints is its own `body_pos` / `bo
 
 from __future__ import annotations
 
+import sys
+
 import jax.numpy as jnp
 import mujoco
 import numpy as np
@@ -36,6 +38,12 @@ def supported(m) -> bool:
                 and np.all(np.asarray(m.jnt_dofadr) == np.arange(njnt))
                 and np.all(jt == jt[:1])
                 and np.all(np.isin(jt, (P.JointType.SLIDE, P.JointType.HINGE))))
+
+
+def stages(m):
+    """The module whose `kinematics`, `com_pos`, `crb`, `com_vel` and `rne` (each (m, d) -> d)
+    the chain step runs on `m`: this one where `supported(m)`, else MJX's own `smooth`."""
+    return sys.modules[__name__] if supported(m) else P.smooth
 
 
 # ----------------------------------------------------------------------------------------------

@@ -216,15 +216,15 @@ def make_constraint(m, d, lay=None):
 
 def fwd_position(m, d, lay=None):
     """`forward.fwd_position` with compressed tendon and constraint Jacobians, and the chain's
-    own kinematics, com and crb stages where its layout allows (`smooth.supported`).
+    own kinematics, com and crb stages where its layout allows (`smooth.stages`).
     Returns (d, efc rows, tendon rows)."""
     lay = layout(m) if lay is None else lay
-    own = SM.supported(m)
-    d = (SM.kinematics if own else P.smooth.kinematics)(m, d)
-    d = (SM.com_pos if own else P.smooth.com_pos)(m, d)
+    smooth = SM.stages(m)
+    d = smooth.kinematics(m, d)
+    d = smooth.com_pos(m, d)
     d = P.smooth.camlight(m, d)
     d, ten = tendon(m, d, lay)
-    d = (SM.crb if own else P.smooth.crb)(m, d)
+    d = smooth.crb(m, d)
     d = tendon_armature(m, d, ten)
     d = P.smooth.factor_m(m, d)
     d = P.collision(m, d)
@@ -258,13 +258,13 @@ def passive(m, d, ten: Rows):
 def fwd_velocity(m, d, ten: Rows):
     """`forward.fwd_velocity`; tendon velocities and forces from the compressed ten_J. The tendon
     bias (armature x d ten_J/dt qdot) of fixed tendons is exactly zero and skipped. com_vel and
-    rne are the chain's own where its layout allows (`smooth.supported`)."""
-    own = SM.supported(m)
+    rne are the chain's own where its layout allows (`smooth.stages`)."""
+    smooth = SM.stages(m)
     d = P.replace_impl(d, actuator_velocity=P.impl(d).actuator_moment @ d.qvel,
                        ten_velocity=ten.dot(d.qvel) if m.ntendon else P.impl(d).ten_velocity)
-    d = (SM.com_vel if own else P.smooth.com_vel)(m, d)
+    d = smooth.com_vel(m, d)
     d = passive(m, d, ten)
-    return SM.rne(m, d) if own else P.smooth.rne(m, d)
+    return smooth.rne(m, d)
 
 
 def xfrc_accumulate(m, d):
