@@ -114,7 +114,7 @@ C_STAR = (0.5, -0.3, 0.2)
 
 def test_actor_gradient_direction_on_quadratic_critic(state):
     s = state.replace(critic=QuadraticCritic(C_STAR), critic_params={}, target_critic_params={},
-                      critic_opt=ddpg._adam(NET).init({}))
+                      critic_opt=ddpg.adam(NET).init({}))
     obs = _batch(jax.random.PRNGKey(4)).obs
     grads = jax.jit(jax.grad(ddpg.actor_loss), static_argnums=())(s.actor_params, s, obs)
 

@@ -35,10 +35,14 @@ NODE_TOL_M = 5e-5
 
 @jax.jit
 def _mjx_print(sim, pla, cmds):
-    s = F.print_path(sim, pla, F.init(sim, pla, jnp.zeros(2)), cmds[:2])
-    s = F.dwell(sim, pla, s, DWELL_S, DWELL_SUBSTEPS)
-    s_end = F.print_path(sim, pla, s, cmds[2:])
-    return s_end, F.settle(sim, pla, s_end, SETTLE_S, release_s=RELEASE_S)
+    """The C twin's print (two moves, the dwell, two moves, the settle) as ONE schedule, so the
+    program holds one traced substep; returns (state after the last move, state after the settle)."""
+    p0 = jnp.zeros(2)
+    printing = F.concat(F.path_schedule(sim, p0, cmds[:2]), F.dwell_schedule(sim, cmds[1, :2], DWELL_S, DWELL_SUBSTEPS),
+                        F.path_schedule(sim, cmds[1, :2], cmds[2:]))
+    sched = F.concat(printing, F.settle_schedule(sim, cmds[-1, :2], SETTLE_S, release_s=RELEASE_S))
+    s_set, states = F.run_schedule(sim, pla, F.init(sim, pla, p0), sched, observe=lambda st: st)
+    return jax.tree_util.tree_map(lambda x: x[printing.dt.shape[0] - 1], states), s_set
 
 
 @pytest.fixture(scope="module")

@@ -41,10 +41,12 @@ def episodes():
     @jax.jit
     @jax.vmap
     def run(params):
-        s = e.reset(jax.random.PRNGKey(0), params)
-        s1 = e.step(s, e.feedforward(s))
-        s3 = jax.lax.fori_loop(1, e.n_steps, lambda i, st: e.step(st, e.feedforward(st)), s1)
-        return s1.strand, s3
+        def move(st, _):  # one traced env step for all moves (one compiled substep)
+            st = e.step(st, e.feedforward(st))
+            return st, st.strand
+
+        s3, strands = jax.lax.scan(move, e.reset(jax.random.PRNGKey(0), params), None, length=e.n_steps)
+        return jax.tree_util.tree_map(lambda x: x[0], strands), s3
 
     return e, p0, jax.device_get(run(params))
 

@@ -170,9 +170,16 @@ class DDPGState:
     net: NetConfig = struct.field(pytree_node=False)
 
 
-def _adam(net: NetConfig) -> optax.GradientTransformation:
-    # Adam's direction only; the (possibly traced) learning rate is applied in `_apply`.
-    return optax.scale_by_adam(b1=net.adam_b1, b2=net.adam_b2, eps=net.adam_eps)
+def adam(net: NetConfig) -> optax.GradientTransformation:
+    """Adam's direction only (the possibly traced learning rate is applied in `apply_adam`), on
+    each network's parameters raveled into one vector (`optax.flatten`): the same elementwise
+    update, in a few fused kernels instead of several per layer (the update program compiles in
+    about half the time on a CPU)."""
+    leafwise = optax.scale_by_adam(b1=net.adam_b1, b2=net.adam_b2, eps=net.adam_eps)
+    flat = optax.flatten(leafwise)
+    pick = lambda tree: flat if jax.tree_util.tree_leaves(tree) else leafwise  # noqa: E731  (no parameters: nothing to ravel)
+    return optax.GradientTransformation(lambda params: pick(params).init(params),
+                                        lambda g, state, params=None: pick(g).update(g, state, params))
 
 
 def init(
@@ -201,7 +208,7 @@ def init(
     actor_params = actor.init(ka, obs)
     critic_params = critic.init(kc, obs, act)
     critic2_params = critic.init(kc2, obs, act)
-    opt = _adam(net)
+    opt = adam(net)
     return DDPGState(
         actor_params=actor_params,
         critic_params=critic_params,
@@ -262,7 +269,8 @@ def soft_update(target, online, tau):
     return jax.tree_util.tree_map(lambda t, o: tau * o + (1.0 - tau) * t, target, online)
 
 
-def _apply(opt, grads, opt_state, params, lr):
+def apply_adam(opt, grads, opt_state, params, lr):
+    """params - lr * the Adam direction of grads; returns (params, opt_state)."""
     direction, opt_state = opt.update(grads, opt_state, params)
     params = jax.tree_util.tree_map(lambda p, d: p - lr * d, params, direction)
     return params, opt_state
@@ -282,20 +290,20 @@ def update(state: DDPGState, batch: Transition, hyper: Hyper):
 
 
 def _update(state: DDPGState, batch: Transition, hyper: Hyper):
-    opt = _adam(state.net)
+    opt = adam(state.net)
     y = td_target(state, batch, hyper)
     (c_loss, q_mean), c_grads = jax.value_and_grad(critic_loss, has_aux=True)(
         state.critic_params, state, batch, hyper, y
     )
-    critic_params, critic_opt = _apply(opt, c_grads, state.critic_opt, state.critic_params, hyper.critic_lr)
+    critic_params, critic_opt = apply_adam(opt, c_grads, state.critic_opt, state.critic_params, hyper.critic_lr)
     _, c2_grads = jax.value_and_grad(critic_loss, has_aux=True)(state.critic2_params, state, batch, hyper, y)
-    critic2_params, critic2_opt = _apply(opt, c2_grads, state.critic2_opt, state.critic2_params, hyper.critic_lr)
+    critic2_params, critic2_opt = apply_adam(opt, c2_grads, state.critic2_opt, state.critic2_params, hyper.critic_lr)
     state = state.replace(
         critic_params=critic_params, critic_opt=critic_opt, critic2_params=critic2_params, critic2_opt=critic2_opt
     )
 
     a_loss, a_grads = jax.value_and_grad(actor_loss)(state.actor_params, state, batch.obs, hyper.actor_l2)
-    actor_params, actor_opt = _apply(opt, a_grads, state.actor_opt, state.actor_params, hyper.actor_lr)
+    actor_params, actor_opt = apply_adam(opt, a_grads, state.actor_opt, state.actor_params, hyper.actor_lr)
 
     state = state.replace(
         actor_params=actor_params,

@@ -32,7 +32,6 @@ import dataclasses
 
 import jax
 import jax.numpy as jnp
-import optax
 from flax import struct
 
 from fp_jax.learn import ddpg, ilc, noise, replay
@@ -158,9 +157,7 @@ def policy_c(env, state: ddpg.DDPGState, actor_params, obs, cfg: "PrintDDPG") ->
 
 
 def _adam_step(net, grads, opt_state, params, lr):
-    opt = optax.scale_by_adam(b1=net.adam_b1, b2=net.adam_b2, eps=net.adam_eps)
-    direction, opt_state = opt.update(grads, opt_state, params)
-    return jax.tree_util.tree_map(lambda p, d: p - lr * d, params, direction), opt_state
+    return ddpg.apply_adam(ddpg.adam(net), grads, opt_state, params, lr)
 
 
 def update_step(env, state: ddpg.DDPGState, batch: Transition, cfg: PrintDDPG, train_actor=True):
