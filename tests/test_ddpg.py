@@ -61,6 +61,31 @@ def test_soft_update_arithmetic_exact():
     np.testing.assert_array_equal(out["b"]["c"], [3.0, -4.0])
 
 
+def test_init_draws_what_the_modules_own_initialisers_draw():
+    """ddpg.init draws all networks in one truncated-normal and one uniform call: the same
+    distributions as flax's `module.init` (hidden kernels lecun-normal, zero biases, the last
+    layer U[-final_init, final_init]), every layer and network its own draw."""
+    net = ddpg.NetConfig(actor_hidden=(256, 192), critic_hidden=(256, 192))
+    s = jax.jit(lambda k: ddpg.init(k, 40, ACT, None, net))(jax.random.PRNGKey(7))
+    ref = s.critic.init(jax.random.PRNGKey(8), jnp.zeros(40), jnp.zeros(ACT))["params"]
+    for tree in (s.actor_params, s.critic_params, s.critic2_params):
+        p = tree["params"]
+        assert sorted(p) == ["Dense_0", "Dense_1", "Dense_2"]
+        for name in ("Dense_0", "Dense_1"):
+            k = np.asarray(p[name]["kernel"])
+            # lecun-normal: std 1 / sqrt(fan_in), truncated at 2 std; within sampling error of flax's own
+            np.testing.assert_allclose(k.std(), 1.0 / np.sqrt(k.shape[0]), rtol=0.03)
+            np.testing.assert_allclose(k.std(), np.asarray(ref[name]["kernel"]).std(), rtol=0.04)
+            assert np.abs(k).max() <= 2.0 / np.sqrt(k.shape[0]) / 0.8796 + 1e-6 and abs(k.mean()) < 0.1 * k.std()
+            assert not np.any(np.asarray(p[name]["bias"]))
+        u = np.concatenate([np.ravel(p["Dense_2"]["kernel"]), np.ravel(p["Dense_2"]["bias"])])
+        assert np.abs(u).max() <= net.final_init
+        np.testing.assert_allclose(u.std(), net.final_init / np.sqrt(3.0), rtol=0.15)  # U[-w, w]: std w / sqrt(3)
+    c1, c2 = s.critic_params["params"]["Dense_0"]["kernel"], s.critic2_params["params"]["Dense_0"]["kernel"]
+    assert float(jnp.abs(c1 - c2).max()) > 0.1 and not np.allclose(c1[:, 0], c1[:, 1])
+    chex.assert_trees_all_equal(s.target_critic2_params, s.critic2_params)
+
+
 def test_update_moves_targets_by_tau(state):
     hyper = ddpg.Hyper(tau=0.25)
     new, m = jax.jit(ddpg.update)(state, _batch(jax.random.PRNGKey(2)), hyper)

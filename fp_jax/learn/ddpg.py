@@ -19,6 +19,7 @@ enter by scaling Adam's direction, so they may be traced.
 from __future__ import annotations
 
 import dataclasses
+import math
 from typing import Sequence
 
 import flax.linen as nn
@@ -115,6 +116,44 @@ def _uniform(scale: float):
     return init
 
 
+_LECUN_TRUNC = 0.87962566103423978  # std of a standard normal truncated to [-2, 2] (flax's variance_scaling)
+
+
+def _draw_params(key, trees: list, final_init: float) -> list:
+    """Initial parameters of MLPs of `nn.Dense` layers with the modules' own initialisers
+    (hidden kernels lecun-normal: truncated normal on [-2, 2] scaled to std 1 / sqrt(fan_in);
+    hidden biases 0; the last layer's kernel and bias U[-final_init, final_init]), for the
+    parameter trees `trees` (`jax.eval_shape` of each module's init), drawn in ONE truncated
+    normal and ONE uniform call for all of them: every separate jax.random call adds its own
+    threefry kernel to the program, and one per layer made the init program the slowest part
+    of a small program's compile."""
+    layers = []
+    for t in trees:
+        names = sorted(t["params"], key=lambda n: int(n.rsplit("_", 1)[1]))
+        layers.append([(n, t["params"][n]["kernel"].shape, t["params"][n]["bias"].shape, i == len(names) - 1)
+                       for i, n in enumerate(names)])
+    n_normal = sum(math.prod(k) for ls in layers for _, k, _, last in ls if not last)
+    n_uniform = sum(math.prod(k) + math.prod(b) for ls in layers for _, k, b, last in ls if last)
+    k_n, k_u = jax.random.split(key)
+    normal = jax.random.truncated_normal(k_n, -2.0, 2.0, (n_normal,), jnp.float32)
+    uniform = jax.random.uniform(k_u, (n_uniform,), jnp.float32, -final_init, final_init)
+    out, i_n, i_u = [], 0, 0
+    for ls in layers:
+        params = {}
+        for name, k, b, last in ls:
+            if last:
+                kernel = uniform[i_u:i_u + math.prod(k)].reshape(k)
+                bias = uniform[i_u + math.prod(k):i_u + math.prod(k) + math.prod(b)].reshape(b)
+                i_u += math.prod(k) + math.prod(b)
+            else:
+                kernel = normal[i_n:i_n + math.prod(k)].reshape(k) / (math.sqrt(k[0]) * _LECUN_TRUNC)
+                bias = jnp.zeros(b, jnp.float32)
+                i_n += math.prod(k)
+            params[name] = {"kernel": kernel, "bias": bias}
+        out.append({"params": params})
+    return out
+
+
 class Actor(nn.Module):
     """mu(s_bar) -> normalised correction in [-1, 1]^act_dim."""
 
@@ -202,12 +241,10 @@ def init(
         raise ValueError(f"ddpg.init: action_scale must have shape ({act_dim},), got {action_scale.shape}")
     actor = Actor(act_dim=act_dim, hidden=tuple(net.actor_hidden), final_init=net.final_init)
     critic = Critic(hidden=tuple(net.critic_hidden), final_init=net.final_init)
-    ka, kc, kc2 = jax.random.split(key, 3)
     obs = jnp.zeros((obs_dim,), jnp.float32)
     act = jnp.zeros((act_dim,), jnp.float32)
-    actor_params = actor.init(ka, obs)
-    critic_params = critic.init(kc, obs, act)
-    critic2_params = critic.init(kc2, obs, act)
+    shapes = [jax.eval_shape(actor.init, key, obs), jax.eval_shape(critic.init, key, obs, act)]
+    actor_params, critic_params, critic2_params = _draw_params(key, shapes + shapes[1:], net.final_init)
     opt = adam(net)
     return DDPGState(
         actor_params=actor_params,
