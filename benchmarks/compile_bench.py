@@ -1,7 +1,8 @@
 """Compile time (lower + XLA compile, no persistent cache) of the semicircle experiment's jitted
 programs on the default JAX backend: `env.reset`, `env.step` (one control step: the move's
-substeps, the settle of the last step, rasteriser, reward) and the whole 10-episode `train`, for
-1 and V vmapped seeds.
+substeps, the settle of the last step, rasteriser, reward), one DDPG update (`ddpg.update`, the
+training's batch), the training's init (networks, Adam states, buffer, env reset) and the whole
+10-episode `train`, for 1 and V vmapped seeds.
 
     python -m benchmarks.compile_bench [--seeds 1 64] [--out runs/bench_compile]
     JAX_PLATFORMS=cpu python -m benchmarks.compile_bench
@@ -71,6 +72,18 @@ def main(argv=None):
     rows.append({"program": "env.step", "seeds": 1, **r})
     tcfg = train.TrainConfig(n_episodes=args.episodes)
     hyper = ddpg.Hyper(updates_per_step=tcfg.max_updates_per_step)
+    import jax.numpy as jnp
+
+    from fp_jax.learn.replay import Transition
+
+    d = ddpg.init(key, env.obs_dim, env.act_dim, hyper, tcfg.net, env.action_scale)
+    b, z = tcfg.batch_size, jnp.zeros
+    batch = Transition(z((b, env.obs_dim)), z((b, env.act_dim)), z(b), z((b, env.obs_dim)), z(b))
+    rows.append({"program": "ddpg.update", "seeds": 1, **_time(jax.jit(ddpg.update), d, batch, hyper)})
+    init_fn, _ = train.make_train_parts(tcfg, env)
+    for v in args.seeds:
+        fn = jax.jit(jax.vmap(lambda k: init_fn(k, hyper, params)))
+        rows.append({"program": "train init", "seeds": v, **_time(fn, jax.random.split(key, v))})
     for v in args.seeds:
         fn = jax.jit(jax.vmap(train.make_train(tcfg, env), in_axes=(0, None, None)))
         r = _time(fn, jax.random.split(key, v), hyper, params)
