@@ -81,6 +81,8 @@ def test_init_draws_what_the_modules_own_initialisers_draw():
         u = np.concatenate([np.ravel(p["Dense_2"]["kernel"]), np.ravel(p["Dense_2"]["bias"])])
         assert np.abs(u).max() <= net.final_init
         np.testing.assert_allclose(u.std(), net.final_init / np.sqrt(3.0), rtol=0.15)  # U[-w, w]: std w / sqrt(3)
+    last = np.asarray(ref["Dense_2"]["kernel"])
+    assert np.abs(last).max() <= net.final_init and last.std() > 0.85 * net.final_init / np.sqrt(3.0)  # flax's own: the same law
     c1, c2 = s.critic_params["params"]["Dense_0"]["kernel"], s.critic2_params["params"]["Dense_0"]["kernel"]
     assert float(jnp.abs(c1 - c2).max()) > 0.1 and not np.allclose(c1[:, 0], c1[:, 1])
     chex.assert_trees_all_equal(s.target_critic2_params, s.critic2_params)

@@ -216,7 +216,10 @@ def adam(net: NetConfig) -> optax.GradientTransformation:
     about half the time on a CPU)."""
     leafwise = optax.scale_by_adam(b1=net.adam_b1, b2=net.adam_b2, eps=net.adam_eps)
     flat = optax.flatten(leafwise)
-    pick = lambda tree: flat if jax.tree_util.tree_leaves(tree) else leafwise  # noqa: E731  (no parameters: nothing to ravel)
+
+    def pick(tree):  # a network without parameters has nothing to ravel
+        return flat if jax.tree_util.tree_leaves(tree) else leafwise
+
     return optax.GradientTransformation(lambda params: pick(params).init(params),
                                         lambda g, state, params=None: pick(g).update(g, state, params))
 
