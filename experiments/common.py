@@ -269,8 +269,8 @@ def run(cfg: ExperimentConfig) -> dict:
           f"(median over seeds; {summary['median_dev_change_learned_vs_feedforward']:+.1%}), Eq. 12 mean "
           f"{np.median(g_mean):.4f} ({summary['median_reward_gain_learned_vs_feedforward']:+.1%}), final "
           f"{np.median(g_final):.4f}; diverged training prints {summary['diverged_fraction']:.0%}")
-    print(f"[{name}] wall {wall:.0f} s including {t_compile:.0f} s compile on {jax.devices()[0].platform}; wrote {out}",
-          flush=True)
+    print(f"[{name}] wall {time.time() - t0:.0f} s including {t_compile:.0f} s compile, {wall - t_compile:.0f} s training "
+          f"and the noise-free prints, then the figures and GIFs, on {jax.devices()[0].platform}; wrote {out}", flush=True)
     return summary
 
 
