@@ -54,8 +54,10 @@ def main(argv=None):
     out = run_dir(args.out, "bench_compile") / "compile.json"
 
     import jax
+    import jax.numpy as jnp
 
     from fp_jax.learn import ddpg, train
+    from fp_jax.learn.replay import Transition
 
     info = machine()  # no persistent compilation cache here: compile time is what is measured
     print("machine:", info, flush=True)
@@ -72,10 +74,6 @@ def main(argv=None):
     rows.append({"program": "env.step", "seeds": 1, **r})
     tcfg = train.TrainConfig(n_episodes=args.episodes)
     hyper = ddpg.Hyper(updates_per_step=tcfg.max_updates_per_step)
-    import jax.numpy as jnp
-
-    from fp_jax.learn.replay import Transition
-
     d = ddpg.init(key, env.obs_dim, env.act_dim, hyper, tcfg.net, env.action_scale)
     b, z = tcfg.batch_size, jnp.zeros
     batch = Transition(z((b, env.obs_dim)), z((b, env.act_dim)), z(b), z((b, env.obs_dim)), z(b))

@@ -25,6 +25,7 @@ from typing import Sequence
 import flax.linen as nn
 import jax
 import jax.numpy as jnp
+import numpy as np
 import optax
 from flax import struct
 
@@ -82,8 +83,6 @@ def check_hyper(hyper: Hyper, prefix: str = "Hyper.") -> Hyper:
     naming the field (as `prefix` + name; a "--..." prefix names the CLI flag) and its allowed
     range for a non-finite or out-of-range value (gamma must be < 1 for the TD target to be
     bounded, learning rates > 0, sigma >= 0, ...)."""
-    import numpy as np
-
     for name, (lo, hi, lo_in, hi_in) in _HYPER_RANGES.items():
         v = np.asarray(getattr(hyper, name), np.float64)
         ok = np.isfinite(v) & ((v >= lo) if lo_in else (v > lo)) & ((v <= hi) if hi_in else (v < hi))
@@ -123,33 +122,27 @@ def _draw_params(key, trees: list, final_init: float) -> list:
     """Initial parameters of MLPs of `nn.Dense` layers with the modules' own initialisers
     (hidden kernels lecun-normal: truncated normal on [-2, 2] scaled to std 1 / sqrt(fan_in);
     hidden biases 0; the last layer's kernel and bias U[-final_init, final_init]), for the
-    parameter trees `trees` (`jax.eval_shape` of each module's init), drawn in ONE truncated
-    normal and ONE uniform call for all of them: every separate jax.random call adds its own
+    parameter trees `trees` (`jax.eval_shape` of each module's init), drawn in one truncated
+    normal and one uniform call for all of them: every separate jax.random call adds its own
     threefry kernel to the program, and one per layer made the init program the slowest part
     of a small program's compile."""
-    layers = []
-    for t in trees:
-        names = sorted(t["params"], key=lambda n: int(n.rsplit("_", 1)[1]))
-        layers.append([(n, t["params"][n]["kernel"].shape, t["params"][n]["bias"].shape, i == len(names) - 1)
-                       for i, n in enumerate(names)])
-    n_normal = sum(math.prod(k) for ls in layers for _, k, _, last in ls if not last)
-    n_uniform = sum(math.prod(k) + math.prod(b) for ls in layers for _, k, b, last in ls if last)
+    layers = [[(n, t["params"][n]) for n in sorted(t["params"], key=lambda n: int(n.rsplit("_", 1)[1]))]
+              for t in trees]
+    hidden = [p["kernel"].shape for ls in layers for _, p in ls[:-1]]
+    last = [p[f].shape for ls in layers for f in ("kernel", "bias") for p in (ls[-1][1],)]
+
+    def pieces(flat, shapes):  # consecutive slices of `flat`, one per shape
+        cuts = np.cumsum([math.prod(sh) for sh in shapes])[:-1]
+        return iter([x.reshape(sh) for x, sh in zip(jnp.split(flat, cuts), shapes)])
+
     k_n, k_u = jax.random.split(key)
-    normal = jax.random.truncated_normal(k_n, -2.0, 2.0, (n_normal,), jnp.float32)
-    uniform = jax.random.uniform(k_u, (n_uniform,), jnp.float32, -final_init, final_init)
-    out, i_n, i_u = [], 0, 0
+    normal = pieces(jax.random.truncated_normal(k_n, -2.0, 2.0, (sum(map(math.prod, hidden)),)), hidden)
+    uniform = pieces(jax.random.uniform(k_u, (sum(map(math.prod, last)),), jnp.float32, -final_init, final_init), last)
+    out = []
     for ls in layers:
-        params = {}
-        for name, k, b, last in ls:
-            if last:
-                kernel = uniform[i_u:i_u + math.prod(k)].reshape(k)
-                bias = uniform[i_u + math.prod(k):i_u + math.prod(k) + math.prod(b)].reshape(b)
-                i_u += math.prod(k) + math.prod(b)
-            else:
-                kernel = normal[i_n:i_n + math.prod(k)].reshape(k) / (math.sqrt(k[0]) * _LECUN_TRUNC)
-                bias = jnp.zeros(b, jnp.float32)
-                i_n += math.prod(k)
-            params[name] = {"kernel": kernel, "bias": bias}
+        params = {n: {"kernel": next(normal) / (math.sqrt(p["kernel"].shape[0]) * _LECUN_TRUNC),
+                      "bias": jnp.zeros(p["bias"].shape, jnp.float32)} for n, p in ls[:-1]}
+        params[ls[-1][0]] = {"kernel": next(uniform), "bias": next(uniform)}
         out.append({"params": params})
     return out
 

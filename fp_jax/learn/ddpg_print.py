@@ -156,26 +156,22 @@ def policy_c(env, state: ddpg.DDPGState, actor_params, obs, cfg: "PrintDDPG") ->
     return jnp.clip(ilc_step(env, obs, cfg.ilc_gain) + cfg.residual_scale * mu, -1.0, 1.0) if cfg.residual else mu
 
 
-def _adam_step(net, grads, opt_state, params, lr):
-    return ddpg.apply_adam(ddpg.adam(net), grads, opt_state, params, lr)
-
-
 def update_step(env, state: ddpg.DDPGState, batch: Transition, cfg: PrintDDPG, train_actor=True):
     """One DDPG update (as `fp_jax.learn.ddpg.update`: the critics on the TD target of the target
     policy, then the actor against the updated critic, then the targets) of the learner's policy
     (`policy_c`), whose actor loss adds actor_l2 |mu|^2 and bc_weight |policy - ilc_step|^2.
     With twin = 1 the target takes the lower of the two target critics. A non-finite update is
     skipped (the state comes back unchanged); with train_actor False only the critics learn."""
-    hyper = cfg.hyper
+    hyper, opt = cfg.hyper, ddpg.adam(state.net)
     next_c = policy_c(env, state, state.target_actor_params, batch.next_obs, cfg)
     q1 = state.critic.apply(state.target_critic_params, batch.next_obs, next_c)
     q2 = state.critic.apply(state.target_critic2_params, batch.next_obs, next_c)
     q_next = jnp.where(hyper.twin > 0.5, jnp.minimum(q1, q2), q1)
     y = jax.lax.stop_gradient(batch.reward + hyper.gamma * (1.0 - batch.done) * q_next)
     (_, q_mean), g1 = jax.value_and_grad(ddpg.critic_loss, has_aux=True)(state.critic_params, state, batch, hyper, y)
-    critic, c_opt = _adam_step(state.net, g1, state.critic_opt, state.critic_params, hyper.critic_lr)
+    critic, c_opt = ddpg.apply_adam(opt, g1, state.critic_opt, state.critic_params, hyper.critic_lr)
     _, g2 = jax.value_and_grad(ddpg.critic_loss, has_aux=True)(state.critic2_params, state, batch, hyper, y)
-    critic2, c2_opt = _adam_step(state.net, g2, state.critic2_opt, state.critic2_params, hyper.critic_lr)
+    critic2, c2_opt = ddpg.apply_adam(opt, g2, state.critic2_opt, state.critic2_params, hyper.critic_lr)
     s1 = state.replace(critic_params=critic, critic_opt=c_opt, critic2_params=critic2, critic2_opt=c2_opt)
     base = jax.lax.stop_gradient(ilc_step(env, batch.obs, cfg.ilc_gain))
 
@@ -187,7 +183,7 @@ def update_step(env, state: ddpg.DDPGState, batch: Transition, cfg: PrintDDPG, t
                 + cfg.bc_weight * jnp.mean(jnp.sum((c - base) ** 2, -1)))
 
     a_loss, ga = jax.value_and_grad(actor_loss)(s1.actor_params)
-    actor, a_opt = _adam_step(state.net, ga, s1.actor_opt, s1.actor_params, hyper.actor_lr)
+    actor, a_opt = ddpg.apply_adam(opt, ga, s1.actor_opt, s1.actor_params, hyper.actor_lr)
     actor, a_opt = jax.tree_util.tree_map(lambda a, b: jnp.where(train_actor, a, b), (actor, a_opt),
                                           (s1.actor_params, s1.actor_opt))
     new = s1.replace(actor_params=actor, actor_opt=a_opt,
