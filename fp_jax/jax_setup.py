@@ -38,6 +38,29 @@ def set_xla_cpu_flags(environ=os.environ) -> str:
     return flags
 
 
+# XLA's backend (LLVM) optimisation level. XLA's default is 3; at 0, measured on a 2-core CPU, a
+# reverse-mode program of 32 substeps compiles in 10 s instead of 15-17 s and runs 1.8x slower, a
+# forward print up to 3.2x slower. A process whose programs compile for longer than they run
+# (the test suite: backend compile was 1050 s of its 1630 s) is faster at 0; `OPTIMIZED` is the
+# per-compile option (`jax.jit(f, compiler_options=OPTIMIZED)`) that gives a run-heavy program of
+# such a process the default level back.
+BACKEND_OPT_FLAG = "--xla_backend_optimization_level"
+OPTIMIZED = {"xla_backend_optimization_level": 3}
+
+
+def set_backend_optimization_level(level: int, environ=os.environ) -> str:
+    """Add `BACKEND_OPT_FLAG`=level to environ["XLA_FLAGS"] unless XLA_FLAGS already sets it (a
+    user's own value wins). Takes effect only before the process's first JAX computation.
+    Returns the XLA_FLAGS value."""
+    if not 0 <= int(level) <= 3:
+        raise ValueError(f"XLA's backend optimisation level is 0..3, got {level!r}")
+    flags = environ.get("XLA_FLAGS", "")
+    if BACKEND_OPT_FLAG not in flags:
+        flags = f"{flags} {BACKEND_OPT_FLAG}={int(level)}".strip()
+        environ["XLA_FLAGS"] = flags
+    return flags
+
+
 def enable_compilation_cache(path: str | os.PathLike | None = None) -> Path:
     """Turn on JAX's persistent compilation cache (default: `<repo>/.jax_cache`, git-ignored).
 

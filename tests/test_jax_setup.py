@@ -1,6 +1,10 @@
-"""Process-wide JAX settings (`fp_jax.jax_setup`): XLA's CPU flags."""
+"""Process-wide JAX settings (`fp_jax.jax_setup`): XLA's CPU flags and backend optimisation level."""
 
 import os
+
+import jax
+import jax.numpy as jnp
+import pytest
 
 from fp_jax import jax_setup
 
@@ -20,3 +24,25 @@ def test_xla_cpu_flags_are_added_once_and_a_users_own_value_wins():
     assert jax_setup.set_xla_cpu_flags(off) == "" and "XLA_FLAGS" not in off
     # importing fp_jax set them in this process (before its first computation)
     assert all(f.split("=")[0] in os.environ.get("XLA_FLAGS", "") for f in jax_setup.XLA_CPU_FLAGS)
+
+
+def test_backend_optimization_level_is_added_once_and_a_users_own_value_wins():
+    env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
+    flags = jax_setup.set_backend_optimization_level(0, env)
+    assert flags.split() == ["--xla_force_host_platform_device_count=4", "--xla_backend_optimization_level=0"]
+    assert jax_setup.set_backend_optimization_level(2, env) == flags  # the first value stays
+    own = {"XLA_FLAGS": "--xla_backend_optimization_level=3"}
+    assert jax_setup.set_backend_optimization_level(0, own) == "--xla_backend_optimization_level=3"
+    with pytest.raises(ValueError, match="0..3"):
+        jax_setup.set_backend_optimization_level(4, {})
+
+
+def test_optimized_compile_options_compile_and_agree():
+    """`OPTIMIZED` is a valid per-compile option set: a program compiled with it gives the same
+    numbers as the process's default compile of it."""
+    f = lambda x: jnp.cumsum(jnp.sin(x) * x) / (1.0 + x)  # noqa: E731
+    x = jnp.linspace(0.0, 3.0, 64)
+    fast = jax.jit(f).lower(x).compile()
+    opt = jax.jit(f).lower(x).compile(compiler_options=jax_setup.OPTIMIZED)
+    assert fast.as_text() is not None and opt.as_text() is not None
+    assert jnp.allclose(fast(x), opt(x), rtol=1e-6, atol=1e-7)

@@ -16,6 +16,7 @@ import numpy as np
 import pytest
 
 from fp_jax import sim
+from fp_jax.jax_setup import OPTIMIZED
 from fp_jax.hardware.safety import UnsafeCommand, check_move
 from fp_jax.learn import model_print, plan
 from fp_jax.task import curves, rollout
@@ -119,16 +120,18 @@ def test_shape_loss_on_known_strands(setup):
 
 @pytest.fixture(scope="module")
 def batch_objective(setup):
-    """The model print's shape of a batch of plans (one vmapped program, reused)."""
+    """The model print's shape of a batch of plans (one vmapped program, reused; run-heavy, so
+    compiled at XLA's default level, tests/conftest.py)."""
     env, params, cfg, model = setup
     objective = plan.make_objective(env, model, cfg)
-    return jax.jit(jax.vmap(lambda u: objective(params, u, params.pla)))
+    return jax.jit(jax.vmap(lambda u: objective(params, u, params.pla)), compiler_options=OPTIMIZED)
 
 
 @pytest.fixture(scope="module")
 def gradients(setup, batch_objective):
     """The planning loss's gradient at a plan away from u = 0 and central differences along
-    each move's x-offset and speed coordinate, at three step sizes (median kept)."""
+    each move's x-offset and speed coordinate, at three step sizes (median kept); the same
+    batch also prints the feedforward plan u = 0 (its Shape is returned last)."""
     env, params, cfg, model = setup
     objective = plan.make_objective(env, model, cfg)
     u0 = 0.2 * jax.random.normal(jax.random.PRNGKey(1), (env.n_steps, 3))
@@ -141,11 +144,11 @@ def gradients(setup, batch_objective):
             dirs.append(d)
     scales = np.array([1.0, 2.0, 4.0]) * 1e-2
     pts = [u0 + s * sgn * d for d in dirs for s in scales for sgn in (1.0, -1.0)]
-    shapes = batch_objective(jnp.stack(pts))
-    vals = np.asarray(shapes.loss).reshape(len(dirs), len(scales), 2)
+    shapes = batch_objective(jnp.stack(pts + [jnp.zeros_like(u0)]))
+    vals = np.asarray(shapes.loss)[:-1].reshape(len(dirs), len(scales), 2)
     fd = np.median((vals[..., 0] - vals[..., 1]) / (2 * scales[None]), axis=1)
     pred = np.array([float(np.sum(g * d)) for d in dirs])
-    return g, pred, fd, len(pts)
+    return g, pred, fd, jax.tree_util.tree_map(lambda x: float(x[-1]), shapes)
 
 
 def test_planning_gradient_is_finite_and_matches_central_differences(gradients):
@@ -161,7 +164,7 @@ def test_planning_gradient_is_finite_and_matches_central_differences(gradients):
     np.testing.assert_allclose(pred[big], fd[big], rtol=0.1)
 
 
-def test_planner_improves_on_the_feedforward_and_stays_safe(setup, batch_objective, gradients):
+def test_planner_improves_on_the_feedforward_and_stays_safe(setup, gradients):
     """Four Adam steps on the true plant lower the settled-shape loss well below the
     feedforward plan's and bring the strand closer to the curve; the plan passes the safety
     layer; the trace is the running minimum of the losses."""
@@ -170,9 +173,10 @@ def test_planner_improves_on_the_feedforward_and_stays_safe(setup, batch_objecti
     u0 = jnp.zeros((env.n_steps, 3))
     res = jax.jit(plan.make_planner(env, model, cfg))(params, params.pla, u0, jax.random.PRNGKey(0))
     chex.assert_shape(res.losses, (cfg.restarts * cfg.iterations,))
-    ff = jax.tree_util.tree_map(lambda x: float(x[0]), batch_objective(jnp.zeros((gradients[3],) + u0.shape)))
-    # restart 0 starts at u0; the planner's and the batched objective's programs round differently (float32)
-    np.testing.assert_allclose(float(res.losses[0]), ff.loss, rtol=3e-4)
+    ff = gradients[3]  # the feedforward plan's Shape, from the batched objective
+    # restart 0 starts at u0; the planner's and the batched objective's programs round differently
+    # (float32; measured 5.6e-4 between the planner at XLA's backend level 0 and the batch at 3)
+    np.testing.assert_allclose(float(res.losses[0]), ff.loss, rtol=1e-3)
     assert float(res.shape.loss) < 0.8 * ff.loss
     assert float(res.shape.dev_mean_m) < ff.dev_mean_m
     np.testing.assert_array_equal(np.asarray(res.best_so_far), np.minimum.accumulate(np.asarray(res.losses)))

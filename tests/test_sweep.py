@@ -131,13 +131,20 @@ def test_run_shapes_dtypes_and_independent_seeds(metrics):
 
 
 def test_run_repeats_bit_for_bit_and_equals_plain_vmap(toy, runner, metrics):
+    """The same sweep again: bit for bit. Plain vmap of the same training: integer metrics
+    bitwise, floats to float32 rounding (the two are different XLA programs: measured bitwise
+    equal at XLA's default backend level, floats up to 2e-6 apart at the suite's level 0, as the
+    sharded run below)."""
     train_fn, keys, hypers, params = toy
     again = runner(keys, hypers, params)
     plain = jax.device_get(jax.jit(jax.vmap(train_fn, in_axes=(0, 0, None)))(keys, hypers, params)[1])
     for a, b, c in zip(jax.tree_util.tree_leaves(metrics), jax.tree_util.tree_leaves(again),
                        jax.tree_util.tree_leaves(plain)):
         np.testing.assert_array_equal(a, b)
-        np.testing.assert_array_equal(a, c)
+        if a.dtype.kind in "biu":
+            np.testing.assert_array_equal(a, c)
+        else:
+            np.testing.assert_allclose(a, c, rtol=1e-5, atol=1e-6)
 
 
 def test_bad_inputs_name_the_problem(toy):

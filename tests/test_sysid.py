@@ -18,6 +18,7 @@ import pytest
 from scipy.optimize import lsq_linear
 
 from fp_jax import sim
+from fp_jax.jax_setup import OPTIMIZED
 from fp_jax.learn import model_print, sysid, sysid_search
 from fp_jax.perception import camera as camera_lib
 from fp_jax.sim import plants
@@ -288,7 +289,8 @@ def rendered():
     length = float(model_print.path_length(nominal.points[0], rec.actions))
     model = model_print.make_model(env, 1.02 * length, chunk=32)
     traces = (jnp.asarray(rec.trace_px)[None], jnp.asarray(rec.trace_valid)[None])
-    fit = jax.jit(sysid.make_identify(model, cfg))(nominal, nominal.pla, jnp.asarray(rec.actions)[None],
+    # many model prints: run-heavy, so compiled at XLA's default level (tests/conftest.py)
+    fit = jax.jit(sysid.make_identify(model, cfg), compiler_options=OPTIMIZED)(nominal, nominal.pla, jnp.asarray(rec.actions)[None],
                                                   jnp.asarray(rec.states)[None], jax.random.PRNGKey(0), traces)
     return env, nominal, truth, rec, cfg, jax.device_get(fit)
 

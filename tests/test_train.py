@@ -6,6 +6,7 @@ import jax.numpy as jnp
 import numpy as np
 import pytest
 
+from fp_jax.jax_setup import OPTIMIZED
 from fp_jax.learn import ddpg, train as T
 from fp_jax.testing.toy_env import ToyEnv, make_params
 
@@ -21,7 +22,8 @@ def grid_fn():
     hypers = jax.tree_util.tree_map(lambda a, b: jnp.array([a, b]), HYPER, HYPER.replace(updates_per_step=4, sigma=0.2))
     params = jax.tree_util.tree_map(lambda a, b: jnp.stack([a, b]), make_params(), make_params(sag=0.002))
     train = T.make_train(CFG, ENV)
-    f = jax.jit(jax.vmap(jax.vmap(train, in_axes=(0, None, None)), in_axes=(None, 0, 0)))
+    # 6 trainings of 10 episodes with updates: run-heavy, so at XLA's default level (tests/conftest.py)
+    f = jax.jit(jax.vmap(jax.vmap(train, in_axes=(0, None, None)), in_axes=(None, 0, 0)), compiler_options=OPTIMIZED)
     keys = jax.random.split(jax.random.PRNGKey(7), 3)
     return f, (keys, hypers, params)
 

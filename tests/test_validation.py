@@ -20,12 +20,15 @@ Bridge, cooling and cantilever share one compiled print (one strand config, ten 
 of fixed substeps); the strut, a 0.4 mm nozzle, has its own.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as np
 import pytest
 
 from fp_jax import sim as F
+from fp_jax.jax_setup import OPTIMIZED
 
 # --- constants of the default plant, restated (fp_jax.sim.material sources them)
 RHO, CP, R0 = 1240.0, 1800.0, 0.4e-3  # kg/m^3, J/(kg K), m
@@ -71,7 +74,9 @@ CFG = F.SimConfig(n_segments=28, segment_length=L_SEG, substeps=900)
 SETTLE_SUBSTEPS = 2000
 
 
-@jax.jit
+# 10 moves of 900 substeps and a 2000-substep settle per print: run-heavy, so compiled at XLA's
+# default level (tests/conftest.py)
+@functools.partial(jax.jit, compiler_options=OPTIMIZED)
 def _print(sim, pla, s0, cmds, settle_s, release_s):
     s = F.print_path(sim, pla, s0, cmds)
     sched = F.settle_schedule(sim, s.nozzle, settle_s, SETTLE_SUBSTEPS, release_s)
