@@ -75,6 +75,25 @@ def test_backends_agree(episodes):
         np.testing.assert_allclose(ic["action"], im["action"], atol=1e-7)
 
 
+def test_c_backend_runs_the_envs_schedule(params):
+    """Backend "c" runs what PrintEnv runs: each move at its own substep count (the counts
+    `sim.move_substeps` gives for the applied moves) and the settle in `settle_substeps`."""
+    import jax.numpy as jnp
+
+    from fp_jax import sim
+
+    g = G.PrintGymEnv(TASK, backend="c", action_mode="correction", params=params)
+    g.reset(seed=0)
+    start = g.c_strand.substeps_done  # (counted since construction)
+    steps = [g.step(np.zeros(3, np.float32)) for _ in range(TASK.n_steps)]
+    noz = np.concatenate([np.asarray(params.points[:1]), np.stack([info["action"][:2] for *_, info in steps[:-1]])])
+    counts = [int(sim.move_substeps(params.sim, jnp.asarray(p, jnp.float32), jnp.asarray(info["action"], jnp.float32)))
+              for p, (*_, info) in zip(noz, steps)]
+    assert TASK.substep_loop == "while" and max(counts) < TASK.sim_config.substeps  # the budget is not what runs
+    assert g.c_strand.substeps_done - start == sum(counts) + TASK.settle_substeps
+    assert not steps[-1][-1]["dt_exceeded"]
+
+
 def test_full_action_equals_feedforward_correction(episodes, params):
     """action_mode "full" with a = a_r,t reproduces the zero-correction episode exactly."""
     _, _, s_c = episodes["c"]

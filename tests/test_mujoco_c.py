@@ -103,6 +103,27 @@ def test_mass_conserved_and_counted(runs):
     np.testing.assert_allclose(c.extruded_mass, expected, rtol=1e-6)
 
 
+def test_move_runs_its_own_count_as_sim_move():
+    """`CFilament.move`: ceil(duration / dt_max) substeps of its own (the count `sim.move_substeps`
+    gives, within the budget), the same strand as `step` on a budget of that count; a move longer
+    than the budget keeps the budget and sets dt_exceeded."""
+    ve = PLA.extrusion_speed
+    cmd = np.array([0.9e-3, 1.2e-3, ve])  # 1.5 mm at ve: 0.15 s, 60 substeps at dt_max
+    k = int(F.move_substeps(F.build(CFG, PLA), jnp.zeros(2), jnp.asarray(cmd, jnp.float32)))
+    assert k == 60 < CFG.substeps
+    own = C.CFilament(CFG, PLA, (0.0, 0.0))
+    own.move(cmd)
+    ref = C.CFilament(F.SimConfig(**{**CFG.__dict__, "substeps": k}), PLA, (0.0, 0.0))
+    ref.step(cmd)
+    assert own.substeps_done == ref.substeps_done == k and not own.dt_exceeded
+    np.testing.assert_array_equal(own.centre_line(), ref.centre_line())
+    np.testing.assert_array_equal(own.temperature, ref.temperature)
+    assert own.time == pytest.approx(0.15, rel=1e-12)
+    long = C.CFilament(CFG, PLA, (0.0, 0.0))
+    long.move(np.array([0.0, 4e-3, ve / 2]))  # 0.8 s: 320 substeps needed, the budget is 100
+    assert long.substeps_done == CFG.substeps and long.dt_exceeded
+
+
 def test_to_filament_state_roundtrip(runs):
     sim, _, _, c = runs
     like = F.init(sim, PLA, jnp.zeros(2))

@@ -381,28 +381,45 @@ class CFilament:
         self.nozzle = np.array([px, pz])
         self.time += dt
 
-    def step(self, command) -> None:
-        """One control step, as `sim.step`: straight to command[:2] (m) at command[2] (m/s)
-        (floored at 1e-6), extruding, split into `cfg.substeps` equal substeps."""
+    def _command(self, command):
+        """(target (2,) m, speed m/s floored at 1e-6, duration |target - nozzle| / speed s)."""
         cm = np.asarray(command, np.float64).reshape(-1)
         if cm.shape != (3,) or not np.all(np.isfinite(cm)):
             raise ValueError(f"command must be 3 finite numbers (x m, z m, v m/s), got {command!r}")
         target, v = cm[:2], max(cm[2], 1e-6)
+        return target, v, math.hypot(*(target - self.nozzle)) / v
+
+    def _line(self, target, duration: float, ks: int) -> None:
+        """Straight from the nozzle to `target` in `ks` equal substeps over `duration` s, extruding."""
         p0 = self.nozzle.copy()
-        ks = self.cfg.substeps
-        dt = math.hypot(*(target - p0)) / v / ks
+        dt = duration / ks
         self.dt_exceeded |= dt > self.cfg.dt_max * 1.0001
         dx, dz = float(target[0] - p0[0]), float(target[1] - p0[1])
         for i in range(1, ks + 1):
             f = i / ks
             self.substep((p0[0] + f * dx, p0[1] + f * dz), dt, True, True)
 
-    def _still(self, duration, substeps, what: str):
+    def step(self, command) -> None:
+        """One control step, as `sim.step`: straight to command[:2] (m) at command[2] (m/s)
+        (floored at 1e-6), extruding, split into `cfg.substeps` equal substeps."""
+        target, _, duration = self._command(command)
+        self._line(target, duration, self.cfg.substeps)
+
+    def move(self, command) -> None:
+        """One control step at its own substep count, as `sim.move`: `step`'s line in
+        ceil(duration / dt_max) equal substeps, at least 1 and at most the budget `cfg.substeps`
+        (a longer move keeps the budget and sets `dt_exceeded`); a duration within 5e-5 of a
+        multiple of dt_max rounds down, as `sim.move_substeps` does."""
+        target, _, duration = self._command(command)
+        ks = min(max(1, math.ceil(duration / self.cfg.dt_max * (1.0 - 5e-5))), self.cfg.substeps)
+        self._line(target, duration, ks)
+
+    def _still(self, duration, substeps, what: str, dt_max: float | None = None):
         if not (np.isfinite(duration) and duration > 0):
             raise ValueError(f"{what} duration must be finite and > 0 s, got {duration!r}")
         ks = substeps or max(1, int(np.ceil(float(duration) / self.cfg.dt_max)))
         dt = float(duration) / ks
-        self.dt_exceeded |= dt > self.cfg.dt_max * 1.0001
+        self.dt_exceeded |= dt > (self.cfg.dt_max if dt_max is None else dt_max) * 1.0001
         return ks, dt
 
     def dwell(self, duration: float, substeps: int | None = None) -> None:
@@ -411,12 +428,15 @@ class CFilament:
         for _ in range(ks):
             self.substep(self.nozzle, dt, False, True)
 
-    def settle(self, duration: float, substeps: int | None = None, release_s: float = 0.0) -> None:
+    def settle(self, duration: float, substeps: int | None = None, release_s: float = 0.0,
+               dt_max: float | None = None) -> None:
         """Extrusion stops, the nozzle holds the tip for `release_s` s, then lets go; the strand
-        cools for `duration` s in all (substeps default to ceil(duration / dt_max)), as `sim.settle`."""
+        cools for `duration` s in all (substeps default to ceil(duration / dt_max)), as `sim.settle`.
+        `dt_max` (s): the substep length above which `dt_exceeded` is set (default `cfg.dt_max`;
+        the env's settle allows its own `settle_dt_max`)."""
         if not (np.isfinite(release_s) and release_s >= 0):
             raise ValueError(f"release_s must be finite and >= 0 s, got {release_s!r}")
-        ks, dt = self._still(duration, substeps, "settle")
+        ks, dt = self._still(duration, substeps, "settle", dt_max)
         for i in range(ks):
             self.substep(self.nozzle, dt, False, (i + 1) * dt <= release_s + 1e-6 * dt)
 

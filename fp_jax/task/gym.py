@@ -7,8 +7,10 @@ Everything but the physics goes through PrintEnv's own jitted methods (reset, cl
 observation), so a retuned PrintEnv is followed automatically. Two physics backends:
 
 * ``backend="mjx"``: the jitted `PrintEnv.step` (MJX strand) on host arrays;
-* ``backend="c"``: the same strand model in C MuJoCo (`fp_jax.sim.mujoco_c.CFilament`), then the
-  jnp rasteriser / reward of PrintEnv's observation on the copied strand.
+* ``backend="c"``: the same strand model in C MuJoCo (`fp_jax.sim.mujoco_c.CFilament`) on the
+  env's schedule (each move at its own substep count, or at the budget for
+  ``substep_loop="fixed"``; the settle in ``settle_substeps``), then the jnp rasteriser / reward
+  of PrintEnv's observation on the copied strand.
 
 Actions (``action_mode``):
 * ``"full"`` (default): a = [x m, z m, v m/s], the PrintEnv action; Box of the workspace and
@@ -172,11 +174,14 @@ class PrintGymEnv(gymnasium.Env):
         else:
             applied, clipped = _clip(self.env, self._state, a)
             t = int(self._state.t)
-            self.c_strand.step(np.asarray(applied, np.float64))
+            # the env's schedule: each move at its own count ("fixed": the budget), its settle's substeps
+            move = self.c_strand.step if self.env.substep_loop == "fixed" else self.c_strand.move
+            move(np.asarray(applied, np.float64))
             if self.env.dwell_s and self.env.dwell_s[t] > 0:
                 self.c_strand.dwell(self.env.dwell_s[t], self.env.dwell_substeps)
             if t == self.env.n_steps - 1:
-                self.c_strand.settle(self.env.settle_s, release_s=float(self._state.params.release_s))
+                self.c_strand.settle(self.env.settle_s, self.env.settle_substeps,
+                                     release_s=float(self._state.params.release_s), dt_max=self.env.settle_dt_max)
             strand = self.c_strand.to_filament_state(self._state.strand)
             self._state = _finish(self.env, self._state, strand, clipped, applied, jnp.bool_(self.c_strand.unstable))
             nodes, corr, diverged = (self._state.info[k] for k in ("nodes", "corr", "diverged"))
