@@ -38,11 +38,12 @@ def test_backend_optimization_level_is_added_once_and_a_users_own_value_wins():
 
 
 def test_optimized_compile_options_compile_and_agree():
-    """`OPTIMIZED` is a valid per-compile option set: a program compiled with it gives the same
-    numbers as the process's default compile of it."""
+    """`OPTIMIZED` is an option set XLA accepts per compile (an unknown option name raises) and
+    a program compiled with it gives the numbers of the process's own compile of it."""
     f = lambda x: jnp.cumsum(jnp.sin(x) * x) / (1.0 + x)  # noqa: E731
     x = jnp.linspace(0.0, 3.0, 64)
     fast = jax.jit(f).lower(x).compile()
     opt = jax.jit(f).lower(x).compile(compiler_options=jax_setup.OPTIMIZED)
-    assert fast.as_text() is not None and opt.as_text() is not None
     assert jnp.allclose(fast(x), opt(x), rtol=1e-6, atol=1e-7)
+    with pytest.raises(Exception, match="no_such_option"):
+        jax.jit(f).lower(x).compile(compiler_options={"xla_no_such_option": 1})

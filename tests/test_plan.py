@@ -16,8 +16,8 @@ import numpy as np
 import pytest
 
 from fp_jax import sim
-from fp_jax.jax_setup import OPTIMIZED
 from fp_jax.hardware.safety import UnsafeCommand, check_move
+from fp_jax.jax_setup import OPTIMIZED
 from fp_jax.learn import model_print, plan
 from fp_jax.task import curves, rollout
 from fp_jax.task.env import PrintEnv

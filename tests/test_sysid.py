@@ -290,8 +290,9 @@ def rendered():
     model = model_print.make_model(env, 1.02 * length, chunk=32)
     traces = (jnp.asarray(rec.trace_px)[None], jnp.asarray(rec.trace_valid)[None])
     # many model prints: run-heavy, so compiled at XLA's default level (tests/conftest.py)
-    fit = jax.jit(sysid.make_identify(model, cfg), compiler_options=OPTIMIZED)(nominal, nominal.pla, jnp.asarray(rec.actions)[None],
-                                                  jnp.asarray(rec.states)[None], jax.random.PRNGKey(0), traces)
+    identify = jax.jit(sysid.make_identify(model, cfg), compiler_options=OPTIMIZED)
+    fit = identify(nominal, nominal.pla, jnp.asarray(rec.actions)[None], jnp.asarray(rec.states)[None],
+                   jax.random.PRNGKey(0), traces)
     return env, nominal, truth, rec, cfg, jax.device_get(fit)
 
 
