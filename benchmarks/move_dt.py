@@ -6,7 +6,7 @@ ceil(longest move / dt_max)): the settled centre line's largest node change agai
 dt (mm and % of the strand's extent; nodes are compared index by index, so a print that emits
 one segment fewer moves by about a segment), the extruded segments, the largest neighbour gap,
 the settled deviation from the curve (mean / max, mm) and the settled step's Eq. 12 reward.
-Issue 17's referee for a larger dt: dt-halving must change the result by < 2 %.
+A larger dt is acceptable where dt-halving changes the result by < 2 %.
 
     python -m benchmarks.move_dt [--tasks semicircle straight_line] [--dts-ms 1.25 2.5 5 7.5] [--out runs/bench_move_dt]
 """
@@ -88,7 +88,8 @@ def main(argv=None):
                          **{key: v for key, v in r.items() if key != "nodes"}})
             print(f"  {name} dt {d:g} ms: {json.dumps(rows[-1])}", flush=True)
         res[name] = {"extent_mm": 1e3 * extent, "rows": rows}
-    summary = {"machine": machine(), "command": command("benchmarks.move_dt", argv), "config": dataclasses.asdict(cfg), "results": res}
+    summary = {"machine": machine(), "command": command("benchmarks.move_dt", argv), "config": dataclasses.asdict(cfg),
+               "results": res}
     (out / "move_dt.json").write_text(json.dumps(summary, indent=1))
     print(table(res))
     print(f"wrote {out / 'move_dt.json'}")

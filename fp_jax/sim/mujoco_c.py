@@ -34,6 +34,7 @@ import numpy as np
 from fp_jax import sim
 from fp_jax.sim import PLA, SimConfig, cooling
 from fp_jax.sim.material import check
+from fp_jax.sim.schedule import OWN_COUNT_ROUND_DOWN
 
 _BAD_STATE = tuple(int(w) for w in (mujoco.mjtWarning.mjWARN_BADQPOS, mujoco.mjtWarning.mjWARN_BADQVEL,
                                       mujoco.mjtWarning.mjWARN_BADQACC))
@@ -382,12 +383,12 @@ class CFilament:
         self.time += dt
 
     def _command(self, command):
-        """(target (2,) m, speed m/s floored at 1e-6, duration |target - nozzle| / speed s)."""
+        """(target (2,) m, duration |target - nozzle| / speed s; the speed floored at 1e-6 m/s)."""
         cm = np.asarray(command, np.float64).reshape(-1)
         if cm.shape != (3,) or not np.all(np.isfinite(cm)):
             raise ValueError(f"command must be 3 finite numbers (x m, z m, v m/s), got {command!r}")
         target, v = cm[:2], max(cm[2], 1e-6)
-        return target, v, math.hypot(*(target - self.nozzle)) / v
+        return target, math.hypot(*(target - self.nozzle)) / v
 
     def _line(self, target, duration: float, ks: int) -> None:
         """Straight from the nozzle to `target` in `ks` equal substeps over `duration` s, extruding."""
@@ -402,17 +403,17 @@ class CFilament:
     def step(self, command) -> None:
         """One control step, as `sim.step`: straight to command[:2] (m) at command[2] (m/s)
         (floored at 1e-6), extruding, split into `cfg.substeps` equal substeps."""
-        target, _, duration = self._command(command)
+        target, duration = self._command(command)
         self._line(target, duration, self.cfg.substeps)
 
     def move(self, command) -> None:
         """One control step at its own substep count, as `sim.move`: `step`'s line in
         ceil(duration / dt_max) equal substeps, at least 1 and at most the budget `cfg.substeps`
         (a longer move keeps the budget and sets `dt_exceeded`); a duration within 5e-5 of a
-        multiple of dt_max rounds down, as `sim.move_substeps` does."""
-        target, _, duration = self._command(command)
-        ks = min(max(1, math.ceil(duration / self.cfg.dt_max * (1.0 - 5e-5))), self.cfg.substeps)
-        self._line(target, duration, ks)
+        multiple of dt_max rounds down (`OWN_COUNT_ROUND_DOWN`), as `sim.move_substeps` does."""
+        target, duration = self._command(command)
+        k = math.ceil(duration / self.cfg.dt_max * (1.0 - OWN_COUNT_ROUND_DOWN))
+        self._line(target, duration, min(max(1, k), self.cfg.substeps))
 
     def _still(self, duration, substeps, what: str, dt_max: float | None = None):
         if not (np.isfinite(duration) and duration > 0):

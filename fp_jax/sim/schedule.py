@@ -45,6 +45,11 @@ def move_schedule(sim: Filament, p0, command) -> Schedule:
     return Schedule(p0[None] + fr[:, None] * (target - p0)[None], jnp.full(ks, dt), on, on)
 
 
+# a move whose duration is within this fraction of a multiple of dt_max takes that multiple's count
+# (float32 rounding of the duration); shared with the C twin's `CFilament.move`
+OWN_COUNT_ROUND_DOWN = 5e-5
+
+
 def move_substeps(sim: Filament, p0, command) -> jax.Array:
     """Substeps one control step needs at its own duration |dp| / v: ceil(duration / dt_max),
     at least 1 and at most the static budget `sim.cfg.substeps` (int32; a longer move keeps the
@@ -52,7 +57,7 @@ def move_substeps(sim: Filament, p0, command) -> jax.Array:
     (float32 rounding; the substep stays inside run_schedule's 1e-4 tolerance)."""
     command = jnp.asarray(command, jnp.float32)
     duration = safe_norm(command[:2] - jnp.asarray(p0, jnp.float32)) / jnp.maximum(command[2], 1e-6)
-    k = jnp.ceil(duration / sim.cfg.dt_max * (1.0 - 5e-5))
+    k = jnp.ceil(duration / sim.cfg.dt_max * (1.0 - OWN_COUNT_ROUND_DOWN))
     return jnp.clip(k, 1, sim.cfg.substeps).astype(jnp.int32)
 
 
