@@ -108,8 +108,10 @@ def test_mass_conservation_and_drawing(sim, speed_ratio):
     np.testing.assert_allclose(geometric, np.asarray(s.mass)[act], rtol=1e-4)
     area_ratio = np.asarray(s.mass)[act] / (pla.density * np.asarray(s.length0)[act]) / float(pla.nozzle_area)
     np.testing.assert_allclose(area_ratio, 1.0 / speed_ratio, rtol=0.02)
-    assert np.all(np.asarray(s.length0)[act] >= L_SEG)  # a segment is the nozzle travel since the last
-    assert np.all(np.asarray(s.length0)[act] < 1.02 * L_SEG)
+    # the first segment spans the bed point to the nozzle (at least a segment's travel, at most a
+    # substep's more); every later one is cut off the gripped tip at exactly one segment length
+    assert L_SEG <= float(s.length0[0]) < 1.02 * L_SEG
+    np.testing.assert_allclose(np.asarray(s.length0)[act][1:], L_SEG, rtol=1e-6)
     tau_ratio = np.asarray(pla.cooling_time(np.asarray(s.radius)[act])) / float(pla.cooling_time(pla.nozzle_radius))
     np.testing.assert_allclose(tau_ratio, np.sqrt(1.0 / speed_ratio), rtol=0.02)
     assert float(s.max_gap) < 0.01 * L_SEG

@@ -28,6 +28,12 @@ def test_halving_dt_changes_little():
     diff = np.abs(np.asarray(F.centre_line(sim, a)) - np.asarray(F.centre_line(fine, b))).max()
     assert diff < 0.02 * length, diff / length
     assert float(b.max_gap) < 0.01 * L_SEG
+    # nor do the segments: each one cut off the gripped tip is one segment length at any dt (the
+    # first is placed towards the nozzle, the last took in the bead at the release)
+    na = int(a.n_active)
+    assert int(b.n_active) == na
+    for s in (a, b):
+        np.testing.assert_allclose(np.asarray(s.length0)[1 : na - 1], L_SEG, rtol=1e-6)
 
 
 def test_cold_cantilever_matches_beam_theory():

@@ -12,6 +12,8 @@ settle, temperatures within 2e-3 K, radii within 2e-5 relative, axial strains (u
 the test would catch if it drifted (see `test_cooling_changes_sag`).
 """
 
+import dataclasses
+
 import chex
 import jax
 import jax.numpy as jnp
@@ -141,13 +143,16 @@ def test_cooling_changes_sag():
     moves much further from the commanded end point than with a fan (C model on its own)."""
     k = np.arange(1, 5)
     cmds = np.stack([0.004 * k, 0.004 * k, np.full(4, 0.01)], -1)  # 45 degrees: gravity bends it
+    # the soft strand's fold in still air needs a finer step than CFG's 5.7 ms to converge: the
+    # still-air end point at 100 / 200 / 400 / 800 substeps a move: 5.0 / 17 / 11.0 / 10.8 mm
+    cfg = dataclasses.replace(CFG, substeps=400)
     dev = {}
     for h in (30.0, 250.0):
-        c = C.CFilament(CFG, F.PLA(extrusion_speed=0.01, h_conv=h), (0.0, 0.0))
+        c = C.CFilament(cfg, F.PLA(extrusion_speed=0.01, h_conv=h), (0.0, 0.0))
         c.print_path(cmds, settle_s=SETTLE_S)
         dev[h] = np.linalg.norm(c.centre_line()[c.n_active] - cmds[-1, :2])
         assert np.all(c.temperature[c.active] < F.PLA().t_extrude)
-    # measured: 35 mm (still air, the soft strand folds over) vs 2.3 mm (fan)
+    # measured: 11.0 mm (still air, the soft strand folds over) vs 2.4 mm (fan)
     assert dev[30.0] > 3 * dev[250.0] and dev[250.0] > 10 * NODE_TOL_M, dev
 
 

@@ -8,8 +8,9 @@ strand the bead is the end of the newest body, up to the nozzle tip: the body (w
 its segment's start) grows at its end, its material stays where it was laid.
 
 Every segment length l of nozzle travel the bead becomes a segment:
-- gripped: it is cut off the newest body's end, along that body's axis, moving with the body's
-  material there; no stress at birth;
+- gripped: a segment of exactly l is cut off the newest body's end, along that body's axis,
+  moving with the body's material there; no stress at birth. The travel past l (at most one
+  substep's) stays in the bead, so the segments and their count do not depend on dt;
 - not gripped (the first segment, or after a release): placed from the strand's end (or the bed
   point) towards the nozzle, at rest, and gripped from then on.
 When the nozzle lets go, the bead joins the newest segment (mass, length, mixed temperature).
@@ -69,7 +70,17 @@ def emit_and_release(sim: Filament, pla: PLA, state, p_new, dt, extruding, hold)
     ang_free = jnp.arctan2(u_free[1], u_free[0])
     ang_free = jnp.where(state.n_active > 0, a[tip] + _wrap(ang_free - a[tip]), ang_free)
     split = emit & gripped
-    new_len = jnp.where(split, path, jnp.maximum(dist, 0.5 * l))
+    # the overshoot past l is the last part of this substep's melt: it stays in the bead (at
+    # t_extrude, extruded in the last fraction of dt) so that a cut segment is exactly l long
+    # whatever the substep
+    frac = jnp.clip((path - l) / jnp.maximum(travel, 1e-12), 0.0, 1.0)
+    m_carry = jnp.where(split, dm * frac, 0.0)
+    time_carry = state.time + dt * (1.0 - 0.5 * frac)
+    m_seg = pending - m_carry
+    t_seg = jnp.where(split, (pending * t_bead - m_carry * pla.t_extrude) / jnp.where(split, m_seg, 1.0), t_bead)
+    time_seg = jnp.where(split, (pending * time_bead - m_carry * time_carry) / jnp.where(split, m_seg, 1.0),
+                         time_bead)
+    new_len = jnp.where(split, l, jnp.maximum(dist, 0.5 * l))
     new_pose = jnp.where(split, jnp.concatenate([cut_point, a[tip][None]]),
                          jnp.concatenate([p0, ang_free[None]]))
     qv = state.data.qvel.reshape(n, 3)
@@ -82,20 +93,20 @@ def emit_and_release(sim: Filament, pla: PLA, state, p_new, dt, extruding, hold)
     state = state.replace(
         data=state.data.replace(qpos=q.reshape(-1), qvel=qv.reshape(-1)),
         active=state.active | new,
-        mass=jnp.where(new, pending, state.mass),
+        mass=jnp.where(new, m_seg, state.mass),
         length0=jnp.where(new, new_len, state.length0),
         strain=jnp.where(new, 0.0, state.strain),
-        radius=jnp.where(new, jnp.sqrt(jnp.maximum(pending, 1e-15) / (rho * jnp.pi * new_len)), state.radius),
-        temperature=jnp.where(new, t_bead, state.temperature),
-        birth_time=jnp.where(new, time_bead, state.birth_time),
+        radius=jnp.where(new, jnp.sqrt(jnp.maximum(m_seg, 1e-15) / (rho * jnp.pi * new_len)), state.radius),
+        temperature=jnp.where(new, t_seg, state.temperature),
+        birth_time=jnp.where(new, time_seg, state.birth_time),
         tension=jnp.where(new, jnp.where(split, state.tension[tip], 0.0), state.tension),
         n_active=state.n_active + emit.astype(jnp.int32),
         overflow=state.overflow + (due & ~emit).astype(jnp.int32),
     )
-    path = jnp.where(emit, 0.0, jnp.where(due, path - l, path))
-    pending = jnp.where(emit, 0.0, pending)
+    path = jnp.where(split | (due & ~emit), path - l, jnp.where(emit, 0.0, path))
+    pending = jnp.where(emit, m_carry, pending)
     t_bead = jnp.where(emit, pla.t_extrude, t_bead)
-    time_bead = jnp.where(emit, state.time + dt, time_bead)
+    time_bead = jnp.where(split, time_carry, jnp.where(emit, state.time + dt, time_bead))
 
     # --- release: the bead joins the newest segment
     holding = hold & (state.holding | emit) & (state.n_active > 0)

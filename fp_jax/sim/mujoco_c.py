@@ -218,7 +218,9 @@ class CFilament:
                 q[k] = (q[tip, 0] + lever[0], q[tip, 1] + lever[1], a)
                 w = qv[tip, 2]
                 qv[k] = (qv[tip, 0] - w * lever[1], qv[tip, 1] + w * lever[0], w)
-                length = path
+                length = l
+                frac = min(max((path - l) / max(travel, 1e-12), 0.0), 1.0)
+                m_carry, time_carry = dm * frac, self.time + dt * (1.0 - 0.5 * frac)
                 self.tension[k] = self.tension[tip]
             else:  # from the strand's end (or the bed point) towards the nozzle
                 if self.n_active > 0:
@@ -233,17 +235,20 @@ class CFilament:
                 q[k] = (p0[0], p0[1], ang)
                 qv[k] = 0.0
                 length = max(dist, 0.5 * l)
+                m_carry, time_carry = 0.0, self.time + dt
                 self.tension[k] = 0.0
-            self.mass[k] = pending
+            m_seg = pending - m_carry
+            self.mass[k] = m_seg
             self.length0[k] = length
             self.strain[k] = 0.0
-            self.radius[k] = math.sqrt(max(pending, 1e-15) / (rho * math.pi * length))
-            self.temperature[k] = t_bead
-            self.birth_time[k] = time_bead
+            self.radius[k] = math.sqrt(max(m_seg, 1e-15) / (rho * math.pi * length))
+            self.temperature[k] = (pending * t_bead - m_carry * pla.t_extrude) / m_seg if gripped else t_bead
+            self.birth_time[k] = (pending * time_bead - m_carry * time_carry) / m_seg if gripped else time_bead
             self.active[k] = True
             self.n_active += 1
             new = k
-            path, pending, t_bead, time_bead = 0.0, 0.0, pla.t_extrude, self.time + dt
+            path = path - l if gripped else 0.0
+            pending, t_bead, time_bead = m_carry, pla.t_extrude, time_carry
         elif due:
             path -= l
             self.overflow += 1
