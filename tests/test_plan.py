@@ -73,8 +73,8 @@ def test_decode_stays_inside_the_clip_and_the_safety_limits(setup):
 
 
 def test_emissions_sit_on_the_grid(setup):
-    """Every segment is emitted m grid substeps after the previous one: all have length m ds,
-    whatever the plan (here two different plans)."""
+    """The first segment is emitted at l + ds/2 of path, every later one l further on (cut at
+    exactly l, m grid substeps after the previous one), whatever the plan (here two plans)."""
     env, params, cfg, model = setup
     run = jax.jit(lambda a: model_print.simulate(model, params, params.pla, a, settle=False)[0])
     m = model.substeps_per_segment
@@ -83,8 +83,12 @@ def test_emissions_sit_on_the_grid(setup):
         s = run(a)
         n = int(s.n_active)
         length = float(model_print.path_length(params.points[0], a))
-        assert n == int(length // (m * model.ds_m))
-        np.testing.assert_allclose(np.asarray(s.length0)[:n], m * model.ds_m, rtol=1e-4)
+        l_seg = m * model.ds_m
+        assert l_seg == pytest.approx(env.segment_length, rel=1e-9)
+        assert n == 1 + int((length - l_seg - 0.5 * model.ds_m) // l_seg)
+        np.testing.assert_allclose(np.asarray(s.length0)[1:n], l_seg, rtol=1e-5)
+        first_grid = (m + 0.5) * model.ds_m  # the first segment spans the bed point to the nozzle there
+        assert float(s.length0[0]) <= first_grid * (1 + 1e-5) and float(s.length0[0]) > l_seg
 
 
 def test_model_print_follows_the_env(setup):

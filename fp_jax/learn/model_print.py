@@ -2,24 +2,29 @@
 the env's (`fp_jax.sim.run_schedule` on the env's `Filament`), with its substeps placed so that
 the result is a smooth function of the moves and of the plant.
 
-Why not the env's schedule: the env splits every move into the same number of equal substeps, and
-the strand emits a segment at the first substep end where the nozzle has travelled one segment
-length l since the last emission (the segment then takes the whole travel, l plus the overshoot).
-Where that happens moves with every target and speed, so the emission times and the joints
-jump by up to a substep as a plan changes, and a print is a fine staircase in the plan: its
-derivative is that of the steps, not of the trend (on the leaning line, the reverse-mode
-derivative of the settled shape was 50x its central difference). Here substep ends lie on a
-fixed grid in arc length along the nozzle path,
+Why not the env's schedule: the env splits every move into equal substeps, and the strand emits
+a segment at the first substep end where the nozzle has travelled one segment length l since the
+last emission. Where that happens moves with every target and speed, so the emission times and
+the joints jump by up to a substep as a plan changes, and a print is a fine staircase in the
+plan: its derivative is that of the steps, not of the trend (on the leaning line, the
+reverse-mode derivative of the settled shape was 50x its central difference). Here substep ends
+lie on a fixed grid in arc length along the nozzle path, of spacing
 
-    s_j = j ds,  ds = l / (m - 1/2),  m = ceil(l / (v_min dt_max) + 1/2),
+    ds = l / m,  m = ceil(l / (v_min dt_max)),
+
+shifted by half a substep up to the first emission:
+
+    s_j = (j - 1/2) ds  for j = 1 .. m + 1,   s_j = (j - 1) ds  after it,
 
 merged with the move ends (the path's vertices, so no substep cuts a corner and the nozzle's
-travel adds up to the arc length exactly). Every emission then happens exactly m grid substeps
-after the previous one, half a substep past the threshold (m ds = l + ds/2 > l > (m - 1) ds),
-whatever the plan: every segment is m ds long and its timing (a time along the path) is smooth
-in the plan. The substep count is static: `Model.path_max_m` bounds the path, and grid points
-beyond the path's end are zero-length substeps (dt = 0, no travel, no extrusion: no-ops). The
-settle follows as in the env.
+travel adds up to the arc length exactly). The first segment (placed from the bed point) is
+emitted at s = l + ds/2; each later one is cut at exactly l, the travel past it staying in the
+bead, so every later threshold lies half a substep before a grid point, whatever the plan, and
+each emission happens m grid substeps after the previous one (a move end that falls within half
+a substep past a threshold emits there instead; the segment is l long all the same). The
+timings are smooth in the plan. The substep count is static: `Model.path_max_m` bounds the path,
+and grid points beyond the path's end are zero-length substeps (dt = 0, no travel, no
+extrusion: no-ops). The settle follows as in the env.
 
 The print is run as a scan over chunks of `chunk` substeps, each under `jax.checkpoint`, so
 reverse mode stores one strand state per chunk and recomputes a chunk at a time.
@@ -46,7 +51,7 @@ from fp_jax.task import rollout
 class Model:
     """Static sizes of a model print of one task (hashable).
 
-    ds_m: grid spacing in arc length (m), l / (m - 1/2); substeps_per_segment: m; n_grid: grid
+    ds_m: grid spacing in arc length (m), l / m; substeps_per_segment: m; n_grid: grid
     points (path substeps besides the n_steps move ends); settle_substeps: substeps of the settle
     of settle_s seconds; chunk: substeps per checkpointed chunk (n_grid + n_steps and
     settle_substeps are multiples of it); release_s: how long the nozzle holds the tip into the
@@ -63,8 +68,8 @@ class Model:
 
     @property
     def path_max_m(self) -> float:
-        """The longest nozzle path (m) the grid covers."""
-        return self.n_grid * self.ds_m
+        """The longest nozzle path (m) the grid covers (its last point)."""
+        return (self.n_grid - 1) * self.ds_m
 
     @property
     def n_path(self) -> int:
@@ -79,9 +84,9 @@ def make_model(env, path_max_m: float, chunk: int = 64) -> Model:
     if chunk < 1:
         raise ValueError(f"chunk must be >= 1 substep, got {chunk}")
     seg = env.segment_length
-    m = int(math.ceil(seg / (env.v_min_frac * env.ve * env.dt_max) + 0.5))
-    ds = seg / (m - 0.5)
-    n_path = int(math.ceil(path_max_m / ds)) + env.n_steps
+    m = int(math.ceil(seg / (env.v_min_frac * env.ve * env.dt_max) * (1.0 - 1e-9)))
+    ds = seg / m
+    n_path = int(math.ceil(path_max_m / ds)) + 1 + env.n_steps
     n_path = chunk * int(math.ceil(n_path / chunk))
     # the settle at the env's settle dt (the released strand only droops and cools)
     ks = chunk * int(math.ceil(math.ceil(env.settle_s / env.settle_dt_max - 1e-9) / chunk))
@@ -108,7 +113,8 @@ def path_schedule(model: Model, start, actions) -> tuple[sim.Schedule, jax.Array
     seg = sim.safe_norm(pts[1:] - pts[:-1])
     cum = jnp.concatenate([jnp.zeros(1), jnp.cumsum(seg)])  # (n+1,) arc length at each vertex
     total = jnp.minimum(cum[-1], model.path_max_m)
-    grid = jnp.arange(1, model.n_grid + 1, dtype=jnp.float32) * model.ds_m
+    j = jnp.arange(1, model.n_grid + 1)
+    grid = ((j - 1).astype(jnp.float32) + jnp.where(j <= model.substeps_per_segment + 1, 0.5, 0.0)) * model.ds_m
     s = jnp.sort(jnp.concatenate([jnp.minimum(grid, total), jnp.minimum(cum[1:], total)]))
     s_prev = jnp.concatenate([jnp.zeros(1), s[:-1]])
     n = model.n_steps

@@ -96,7 +96,10 @@ class PrintEnv:
     settle_s: float = 6.0
     final_weight: float = 10.0
     workspace: Workspace = Workspace()
-    dt_max: float = 2.5e-3
+    # s, the moves' substep bound: halving it from 5 ms moves the settled feedforward prints by
+    # < 1 % of their extent, and the neighbour gaps stay those of 1.25 ms; at 7.5 ms the
+    # semicircle's gaps double (benchmarks/README.md, "The moves at a longer substep")
+    dt_max: float = 5e-3
     slack: float = 1.4  # pre-allocated strand length / curve length
     # largest change (m per axis) of the correction from one move to the next that a move follows
     # in full; None: 2 correction_m (a full flip). The longest move, and so the substeps of every
