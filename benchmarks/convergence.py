@@ -2,13 +2,13 @@
 
 Leaning line (0,0)->(15,40) mm as 10 feedforward moves at v = ve = 10 mm/s, PLA with a fixed
 h = 250 W/(m^2 K) (a part-cooling fan), SimConfig(n_segments=32, segment_length=1.5 mm, the axial
-element on), then settle 3 s (released at once). The
-substeps per move are refined 50 -> 100 -> 200 -> 400 with the settle substeps scaled alike
-(300 -> 2400). Reports the largest centre-line node change between successive refinements in %
-of the strand length (a node is a material point: segments are emitted at the first substep past
-each segment length of travel, so node k moves along the strand by up to one substep of travel per
-segment before it), the largest distance of a node from the previous run's centre line (the shape
-change), the largest neighbour gap and whether any substep exceeded dt_max.
+element on), then settle 3 s (released at once). The substeps per move are refined 50 -> 100 ->
+200 -> 400 with the settle substeps scaled alike (300 -> 2400). Reports the largest centre-line
+node change between successive refinements in % of the strand length (a node is a material
+point: each segment is exactly one segment length, emitted at the first substep past it, so a
+node's birth moves by up to one substep), the largest distance of a node from the previous run's
+centre line (the shape change), the largest neighbour gap and whether any substep exceeded
+dt_max.
 Writes <out>/convergence.json.
 
     python -m benchmarks.convergence [--substeps 50 100 200 400] [--out runs/bench_convergence]
