@@ -5,7 +5,9 @@ feedforward print (`rollout.rollout`, each move at its own substep count within 
 ceil(longest move / dt_max)): the settled centre line's largest node change against the finest
 dt (mm and % of the strand's extent; nodes are compared index by index, so a print that emits
 one segment fewer moves by about a segment), the extruded segments, the largest neighbour gap,
-the settled deviation from the curve (mean / max, mm) and the settled step's Eq. 12 reward.
+the settled deviation from the curve (mean / max, mm) and the settled step's Eq. 12 reward; and
+the same print on the C MuJoCo twin (`PrintGymEnv(backend="c")`, the env's schedule at that dt,
+zero corrections): its settled nodes' largest distance from MJX's (mm) and its final reward.
 A larger dt is acceptable where dt-halving changes the result by < 2 %.
 
     python -m benchmarks.move_dt [--tasks semicircle straight_line] [--dts-ms 1.25 2.5 5 7.5] [--out runs/bench_move_dt]
@@ -58,17 +60,32 @@ def settled(task_name: str, dt_s: float) -> dict:
             "budget": env.sim_config.substeps, "max_gap_um": 1e6 * float(state.strand.max_gap),
             "dev_mean_mm": 1e3 * float(dev_mean), "dev_max_mm": 1e3 * float(dev_max),
             "reward_final": float(traj.reward[-1]), "dt_exceeded": bool(state.strand.dt_exceeded),
-            "wall_s": time.perf_counter() - t0}
+            "wall_s": time.perf_counter() - t0, **c_twin(env, params, np.asarray(sim.centre_line(params.sim, state.strand)))}
+
+
+def c_twin(env, params, nodes_mjx) -> dict:
+    """The feedforward print of `env` on the C MuJoCo twin: its settled nodes against MJX's
+    `nodes_mjx` (N+1, 2) m, and its settled step's reward."""
+    from fp_jax.task.gym import PrintGymEnv
+
+    g = PrintGymEnv(env=env, backend="c", action_mode="correction", params=params)
+    g.reset(seed=0)
+    for _ in range(env.n_steps):
+        _, reward, _, _, info = g.step(np.zeros(3, np.float32))
+    nodes_c = np.asarray(info["nodes"])
+    return {"c_max_node_diff_mm": 1e3 * float(np.max(np.abs(nodes_c - nodes_mjx))), "c_reward_final": float(reward)}
 
 
 def table(res: dict) -> str:
     rows = ["| task | moves' dt (ms) | budget | segments | max node change (mm) | % of extent | max gap (um) | "
-            "settled dev mean / max (mm) | final reward |", "|---|---|---|---|---|---|---|---|---|"]
+            "settled dev mean / max (mm) | final reward | C twin: node distance (mm) / final reward |",
+            "|---|---|---|---|---|---|---|---|---|---|"]
     for name, r in res.items():
         for row in r["rows"]:
             rows.append(f"| {name} | {row['dt_ms']:g} | {row['budget']} | {row['n_active']} | {row['max_change_mm']:.3f} "
                         f"| {row['pct_extent']:.2f} | {row['max_gap_um']:.1f} | {row['dev_mean_mm']:.2f} / "
-                        f"{row['dev_max_mm']:.2f} | {row['reward_final']:.4f} |")
+                        f"{row['dev_max_mm']:.2f} | {row['reward_final']:.4f} | {row['c_max_node_diff_mm']:.3f} / "
+                        f"{row['c_reward_final']:.4f} |")
     return "\n".join(rows)
 
 
