@@ -20,7 +20,6 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
-from fp_jax.jax_setup import OPTIMIZED
 from fp_jax.learn.learners import Learner, policy_fn
 from fp_jax.task import rollout
 
@@ -98,9 +97,7 @@ def make_round(env, learners: dict[str, Learner], seeds: dict[str, int]):
             metrics[name] = record_metrics(r)
         return new, metrics
 
-    # the prints are the run-heavy program: XLA's default backend level even in a process that
-    # lowers it (the test suite: 18 s a round at level 0 against 2-3 s at 3 on a 2-core CPU)
-    return jax.jit(init), jax.jit(gather), jax.jit(printer, compiler_options=OPTIMIZED), jax.jit(scatter)
+    return jax.jit(init), jax.jit(gather), jax.jit(printer), jax.jit(scatter)
 
 
 def run_rounds(env, nominal, plas, learners: dict[str, Learner], seeds: dict[str, int], n_prints: int,
