@@ -56,11 +56,12 @@ def settled(task_name: str, dt_s: float) -> dict:
     state, traj = jax.jit(lambda p: rollout.rollout(env, p, rollout.feedforward_policy(env)))(params)
     dev_mean, dev_max = rollout.settled_deviation(env, state)
     n = int(state.strand.n_active)
-    return {"nodes": np.asarray(sim.centre_line(params.sim, state.strand))[: n + 1], "n_active": n,
+    nodes = np.asarray(sim.centre_line(params.sim, state.strand))
+    return {"nodes": nodes[: n + 1], "n_active": n,
             "budget": env.sim_config.substeps, "max_gap_um": 1e6 * float(state.strand.max_gap),
             "dev_mean_mm": 1e3 * float(dev_mean), "dev_max_mm": 1e3 * float(dev_max),
             "reward_final": float(traj.reward[-1]), "dt_exceeded": bool(state.strand.dt_exceeded),
-            "wall_s": time.perf_counter() - t0, **c_twin(env, params, np.asarray(sim.centre_line(params.sim, state.strand)))}
+            "wall_s": time.perf_counter() - t0, **c_twin(env, params, nodes)}
 
 
 def c_twin(env, params, nodes_mjx) -> dict:

@@ -48,7 +48,8 @@ def emit_and_release(sim: Filament, pla: PLA, state, p_new, dt, extruding, hold)
     l_eps = 1e-6 * l  # keeps the radius of an empty bead finite (= the nozzle's)
     r_bead = jnp.sqrt((state.mass_pending + rho * pla.nozzle_area * l_eps)
                       / (rho * jnp.pi * (state.path_since_emit + l_eps)))
-    t_bead = _mix(state.mass_pending, _newton(pla, state.pending_temperature, r_bead, dt), dm, pla.t_extrude)
+    t_cool = _newton(pla, state.pending_temperature, r_bead, dt)
+    t_bead = _mix(state.mass_pending, t_cool, dm, pla.t_extrude)
     time_bead = _mix(state.mass_pending, state.pending_time, dm, state.time + 0.5 * dt)
     path = state.path_since_emit + jnp.where(extruding, travel, 0.0)
     pending = state.mass_pending + dm
@@ -70,16 +71,15 @@ def emit_and_release(sim: Filament, pla: PLA, state, p_new, dt, extruding, hold)
     ang_free = jnp.arctan2(u_free[1], u_free[0])
     ang_free = jnp.where(state.n_active > 0, a[tip] + _wrap(ang_free - a[tip]), ang_free)
     split = emit & gripped
-    # the overshoot past l is the last part of this substep's melt: it stays in the bead (at
-    # t_extrude, extruded in the last fraction of dt) so that a cut segment is exactly l long
-    # whatever the substep
-    frac = jnp.clip((path - l) / jnp.maximum(travel, 1e-12), 0.0, 1.0)
-    m_carry = jnp.where(split, dm * frac, 0.0)
+    # the overshoot past l is the last fraction `frac` of this substep's melt: it stays in the bead
+    # (at t_extrude) so that a cut segment is exactly l long whatever the substep; the segment is
+    # the old bead plus the first 1 - frac of the melt
+    frac = jnp.where(split, jnp.clip((path - l) / jnp.maximum(travel, 1e-12), 0.0, 1.0), 0.0)
+    m_carry = dm * frac
     time_carry = state.time + dt * (1.0 - 0.5 * frac)
     m_seg = pending - m_carry
-    t_seg = jnp.where(split, (pending * t_bead - m_carry * pla.t_extrude) / jnp.where(split, m_seg, 1.0), t_bead)
-    time_seg = jnp.where(split, (pending * time_bead - m_carry * time_carry) / jnp.where(split, m_seg, 1.0),
-                         time_bead)
+    t_seg = _mix(state.mass_pending, t_cool, dm - m_carry, pla.t_extrude)
+    time_seg = _mix(state.mass_pending, state.pending_time, dm - m_carry, state.time + 0.5 * dt * (1.0 - frac))
     new_len = jnp.where(split, l, jnp.maximum(dist, 0.5 * l))
     new_pose = jnp.where(split, jnp.concatenate([cut_point, a[tip][None]]),
                          jnp.concatenate([p0, ang_free[None]]))

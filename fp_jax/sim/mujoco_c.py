@@ -219,8 +219,7 @@ class CFilament:
                 w = qv[tip, 2]
                 qv[k] = (qv[tip, 0] - w * lever[1], qv[tip, 1] + w * lever[0], w)
                 length = l
-                frac = min(max((path - l) / max(travel, 1e-12), 0.0), 1.0)
-                m_carry, time_carry = dm * frac, self.time + dt * (1.0 - 0.5 * frac)
+                frac = min(max((path - l) / max(travel, 1e-12), 0.0), 1.0)  # the overshoot's share of dm
                 self.tension[k] = self.tension[tip]
             else:  # from the strand's end (or the bed point) towards the nozzle
                 if self.n_active > 0:
@@ -235,15 +234,18 @@ class CFilament:
                 q[k] = (p0[0], p0[1], ang)
                 qv[k] = 0.0
                 length = max(dist, 0.5 * l)
-                m_carry, time_carry = 0.0, self.time + dt
+                frac = 0.0
                 self.tension[k] = 0.0
+            m_carry, time_carry = dm * frac, self.time + dt * (1.0 - 0.5 * frac)
             m_seg = pending - m_carry
             self.mass[k] = m_seg
             self.length0[k] = length
             self.strain[k] = 0.0
             self.radius[k] = math.sqrt(max(m_seg, 1e-15) / (rho * math.pi * length))
-            self.temperature[k] = (pending * t_bead - m_carry * pla.t_extrude) / m_seg if gripped else t_bead
-            self.birth_time[k] = (pending * time_bead - m_carry * time_carry) / m_seg if gripped else time_bead
+            # the old bead plus the first 1 - frac of this substep's melt (all of it when not gripped)
+            first = dm - m_carry
+            self.temperature[k] = _mix(self.mass_pending, t_cool, first, pla.t_extrude)
+            self.birth_time[k] = _mix(self.mass_pending, self.pending_time, first, self.time + 0.5 * dt * (1.0 - frac))
             self.active[k] = True
             self.n_active += 1
             new = k
