@@ -132,14 +132,25 @@ def batch_objective(setup):
 
 
 @pytest.fixture(scope="module")
-def gradients(setup, batch_objective):
-    """The planning loss's gradient at a plan away from u = 0 and central differences along
-    each move's x-offset and speed coordinate, at three step sizes (median kept); the same
-    batch also prints the feedforward plan u = 0 (its Shape is returned last)."""
+def planned(setup):
+    """Four Adam steps of the planner from the feedforward plan u = 0 on the true plant (one
+    restart; the planner's program is the suite's one reverse-mode program of the model print)."""
     env, params, cfg, model = setup
-    objective = plan.make_objective(env, model, cfg)
-    u0 = 0.2 * jax.random.normal(jax.random.PRNGKey(1), (env.n_steps, 3))
-    g = np.asarray(jax.jit(jax.grad(lambda u: objective(params, u, params.pla).loss))(u0))
+    cfg = dataclasses.replace(cfg, restarts=1, iterations=4)
+    u0 = jnp.zeros((env.n_steps, 3))
+    return cfg, jax.jit(plan.make_planner(env, model, cfg))(params, params.pla, u0, jax.random.PRNGKey(0))
+
+
+@pytest.fixture(scope="module")
+def gradients(setup, batch_objective, planned):
+    """The planning loss's gradient at the planner's second iterate (away from u = 0: one Adam
+    step moved every resolved coordinate) and central differences along each move's x-offset and
+    speed coordinate, at three step sizes (median kept); the same batch also prints the
+    feedforward plan u = 0 (its Shape is returned last)."""
+    env, params, cfg, model = setup
+    _, res = planned
+    u1, g = np.asarray(res.iterates[1]), np.asarray(res.grads[1])
+    assert np.abs(u1).max() > 0.05
     dirs = []
     for t in range(env.n_steps):
         for c in (0, 2):
@@ -147,18 +158,19 @@ def gradients(setup, batch_objective):
             d[t, c] = 1.0
             dirs.append(d)
     scales = np.array([1.0, 2.0, 4.0]) * 1e-2
-    pts = [u0 + s * sgn * d for d in dirs for s in scales for sgn in (1.0, -1.0)]
-    shapes = batch_objective(jnp.stack(pts + [jnp.zeros_like(u0)]))
-    vals = np.asarray(shapes.loss)[:-1].reshape(len(dirs), len(scales), 2)
+    pts = [u1 + s * sgn * d for d in dirs for s in scales for sgn in (1.0, -1.0)]
+    shapes = batch_objective(jnp.stack(pts + [jnp.zeros_like(u1), jnp.asarray(u1)]))
+    vals = np.asarray(shapes.loss)[:-2].reshape(len(dirs), len(scales), 2)
     fd = np.median((vals[..., 0] - vals[..., 1]) / (2 * scales[None]), axis=1)
     pred = np.array([float(np.sum(g * d)) for d in dirs])
-    return g, pred, fd, jax.tree_util.tree_map(lambda x: float(x[-1]), shapes)
+    return g, pred, fd, jax.tree_util.tree_map(lambda x: float(x[-2]), shapes), float(shapes.loss[-1])
 
 
-def test_planning_gradient_is_finite_and_matches_central_differences(gradients):
+def test_planning_gradient_is_finite_and_matches_central_differences(gradients, planned):
     """Through the whole print and settle: the gradient along every move's x offset and speed
-    agrees with central differences to 10 % where it is resolved (> 2 % of the largest)."""
-    g, pred, fd, _ = gradients
+    agrees with central differences to 10 % where it is resolved (> 2 % of the largest); the
+    planner's loss at the iterate is the batched objective's there."""
+    g, pred, fd, _, loss_u1 = gradients
     chex.assert_tree_all_finite(g)
     assert np.abs(g).max() > 0
     big = np.abs(fd) > 0.02 * np.abs(fd).max()
@@ -166,19 +178,21 @@ def test_planning_gradient_is_finite_and_matches_central_differences(gradients):
     for p, f in zip(pred[big], fd[big]):
         print(f"grad {p: .5e}   central difference {f: .5e}")
     np.testing.assert_allclose(pred[big], fd[big], rtol=0.1)
+    # the planner at XLA's backend level 0, the batch at 3: float32 rounding (measured 1.0e-3 here)
+    np.testing.assert_allclose(float(planned[1].losses[1]), loss_u1, rtol=3e-3)
 
 
-def test_planner_improves_on_the_feedforward_and_stays_safe(setup, gradients):
+def test_planner_improves_on_the_feedforward_and_stays_safe(setup, planned, gradients):
     """Four Adam steps on the true plant lower the settled-shape loss well below the
     feedforward plan's and bring the strand closer to the curve; the plan passes the safety
-    layer; the trace is the running minimum of the losses."""
-    env, params, cfg, model = setup
-    cfg = dataclasses.replace(cfg, restarts=1, iterations=4)
-    u0 = jnp.zeros((env.n_steps, 3))
-    res = jax.jit(plan.make_planner(env, model, cfg))(params, params.pla, u0, jax.random.PRNGKey(0))
+    layer; the trace is the running minimum of the losses, with every iterate and its gradient."""
+    env, params, _, _ = setup
+    cfg, res = planned
     chex.assert_shape(res.losses, (cfg.restarts * cfg.iterations,))
+    chex.assert_shape([res.iterates, res.grads], (cfg.restarts * cfg.iterations, env.n_steps, 3))
+    np.testing.assert_array_equal(np.asarray(res.iterates[0]), 0.0)  # restart 0 starts at u0
     ff = gradients[3]  # the feedforward plan's Shape, from the batched objective
-    # restart 0 starts at u0; the planner's and the batched objective's programs round differently
+    # the planner's and the batched objective's programs round differently
     # (float32; measured 5.6e-4 between the planner at XLA's backend level 0 and the batch at 3)
     np.testing.assert_allclose(float(res.losses[0]), ff.loss, rtol=1e-3)
     assert float(res.shape.loss) < 0.8 * ff.loss
@@ -202,8 +216,8 @@ def test_backtracking_returns_to_the_best_plan_after_a_worse_step():
     cfg = plan.PlanConfig(iterations=12, learning_rate=0.8)
     run = jax.jit(lambda c, u0: plan.descend(_bowl, u0, c), static_argnums=0)
     u0 = jnp.zeros(2)
-    best_u, best, losses = jax.device_get(run(cfg, u0))
-    _, plain, plain_losses = jax.device_get(run(dataclasses.replace(cfg, backtrack=False), u0))
+    best_u, best, losses, _, _ = jax.device_get(run(cfg, u0))
+    _, plain, plain_losses, _, _ = jax.device_get(run(dataclasses.replace(cfg, backtrack=False), u0))
     losses, plain_losses = np.asarray(losses), np.asarray(plain_losses)
     chex.assert_shape(losses, (12,))
     assert float(best.loss) == pytest.approx(losses.min()) and float(plain.loss) == pytest.approx(plain_losses.min())

@@ -203,6 +203,10 @@ class Search:
     shape: Shape  # its settled shape in the model
     losses: jax.Array  # (B,) loss of every model print in the order they ran (inf: diverged)
     best_so_far: jax.Array  # (B,) best loss after each print
+    # gradient searches: the plan of every model print (B, n, 3) and the loss's gradient there
+    # (zeros where the loss or gradient is not finite), in the same order; None for the others
+    iterates: jax.Array | None = None
+    grads: jax.Array | None = None
 
 
 def _trace(losses):
@@ -215,11 +219,13 @@ def descend(value_and_grad, u0, cfg: PlanConfig):
     """Adam on `value_and_grad(u) -> (Shape, gradient)` from u0 for cfg.iterations steps (cosine
     step decay from cfg.learning_rate; with cfg.backtrack, a step that made the plan worse is
     retaken from the best plan at half the length, and the length grows by 1.5 after each better
-    one, up to the schedule's). Returns (best u, its Shape, loss of every iterate (iterations,))."""
+    one, up to the schedule's). Returns (best u, its Shape, loss of every iterate (iterations,),
+    the iterates (iterations, *u0.shape), the gradient at each)."""
     opt = optax.adam(optax.cosine_decay_schedule(cfg.learning_rate, cfg.iterations, alpha=0.1))
 
     def body(carry, _):
         u, st, best_u, best, scale = carry
+        here = u
         shape, g = value_and_grad(u)
         better = shape.loss < best.loss
         best_u = jnp.where(better, u, best_u)
@@ -228,13 +234,13 @@ def descend(value_and_grad, u0, cfg: PlanConfig):
         if cfg.backtrack:
             scale = jnp.where(better, jnp.minimum(1.0, 1.5 * scale), 0.5 * scale)
             u = best_u
-        return (u + scale * upd, st, best_u, best, scale), shape.loss
+        return (u + scale * upd, st, best_u, best, scale), (shape.loss, here, g)
 
     u0 = jnp.asarray(u0, jnp.float32)
     inf = Shape(*(jnp.float32(jnp.inf),) * 5)
-    (_, _, best_u, best, _), losses = jax.lax.scan(body, (u0, opt.init(u0), u0, inf, jnp.float32(1.0)), None,
-                                                   length=cfg.iterations)
-    return best_u, best, losses
+    (_, _, best_u, best, _), (losses, us, grads) = jax.lax.scan(
+        body, (u0, opt.init(u0), u0, inf, jnp.float32(1.0)), None, length=cfg.iterations)
+    return best_u, best, losses, us, grads
 
 
 def make_planner(env, model: model_print.Model, cfg: PlanConfig):
@@ -260,11 +266,15 @@ def make_planner(env, model: model_print.Model, cfg: PlanConfig):
         slow = u0.at[:, 2].set(-4.0)  # the slowest print: more cooling per millimetre
         noise = cfg.init_spread * jax.random.normal(key, (cfg.restarts,) + u0.shape)
         starts = jnp.concatenate([u0[None], slow[None], u0[None] + noise], 0)[: cfg.restarts]
-        best_u, best, losses = jax.vmap(one, in_axes=(None, 0, None))(params, starts, pla)
+        best_u, best, losses, us, grads = jax.vmap(one, in_axes=(None, 0, None))(params, starts, pla)
         k = jnp.argmin(best.loss)
         flat, running = _trace(losses.T)  # print order: iteration by iteration, restarts side by side
+
+        def in_order(x):
+            return jnp.reshape(jnp.swapaxes(x, 0, 1), (-1,) + u0.shape)
+
         return Search(u=best_u[k], shape=jax.tree_util.tree_map(lambda x: x[k], best), losses=flat,
-                      best_so_far=running)
+                      best_so_far=running, iterates=in_order(us), grads=in_order(grads))
 
     return planner
 
