@@ -147,7 +147,7 @@ def gradients(setup, batch_objective, planned):
     step moved every resolved coordinate) and central differences along each move's x-offset and
     speed coordinate, at three step sizes (median kept); the same batch also prints the
     feedforward plan u = 0 (its Shape is returned last)."""
-    env, params, cfg, model = setup
+    env = setup[0]
     _, res = planned
     u1, g = np.asarray(res.iterates[1]), np.asarray(res.grads[1])
     assert np.abs(u1).max() > 0.05
