@@ -146,7 +146,8 @@ def gradients(setup, batch_objective, planned):
     """The planning loss's gradient at the planner's second iterate (away from u = 0: one Adam
     step moved every resolved coordinate) and central differences along each move's x-offset and
     speed coordinate, at three step sizes (median kept); the same batch also prints the
-    feedforward plan u = 0 (its Shape is returned last)."""
+    feedforward plan u = 0 and the iterate (returned: g, its projections, the differences, the
+    feedforward Shape, the loss at the iterate)."""
     env = setup[0]
     _, res = planned
     u1, g = np.asarray(res.iterates[1]), np.asarray(res.grads[1])
