@@ -20,6 +20,7 @@ import jax
 import jax.numpy as jnp
 import numpy as np
 
+from fp_jax.jax_setup import OPTIMIZED
 from fp_jax.learn.learners import Learner, policy_fn
 from fp_jax.task import rollout
 
@@ -97,7 +98,9 @@ def make_round(env, learners: dict[str, Learner], seeds: dict[str, int]):
             metrics[name] = record_metrics(r)
         return new, metrics
 
-    return jax.jit(init), jax.jit(gather), jax.jit(printer), jax.jit(scatter)
+    # the printer is the run-heavy program (every print of a round): at XLA's default level even in
+    # a process that compiles at a lower one (the test suite, `fp_jax.jax_setup`)
+    return jax.jit(init), jax.jit(gather), jax.jit(printer, compiler_options=OPTIMIZED), jax.jit(scatter)
 
 
 def run_rounds(env, nominal, plas, learners: dict[str, Learner], seeds: dict[str, int], n_prints: int,
