@@ -8,7 +8,8 @@ the same model (the task's strand on a given plant), from the feedforward plan u
     FD:       central differences in all 3n coordinates, budget / (6n + 1) Adam steps
 
 Reports per search the best loss, its settled deviation in the model (mean / max, mm), the model
-print at which the best-so-far first reached the CEM's best (gradient and FD), compile time and
+print at which the best-so-far first reached the CEM's best (gradient and FD), the gradient's norm
+at every model print (gradient), compile time and
 run time (one timed call after compiling, so compile is not counted in the run). One run holds
 all three, so the timings share a machine. Writes benchmarks/results/plan_search_<tag>.json.
 
@@ -115,6 +116,9 @@ def main(argv=None):
                       "dev_mean_mm": 1e3 * float(res.shape.dev_mean_m),
                       "dev_max_mm": 1e3 * float(res.shape.dev_max_m), "compile_s": t_c, "run_s": t_r,
                       "best_so_far": np.asarray(res.best_so_far).tolist()}
+        if res.grads is not None:  # the gradient's size at every model print (how noisy the descent's steps are)
+            g = np.asarray(res.grads, np.float64)
+            rows[name]["grad_norm"] = np.linalg.norm(g.reshape(g.shape[0], -1), axis=1).tolist()
         print(f"[plan_search] {name:21s}: {prints} prints, best loss {rows[name]['best_loss']:.4g}, settled "
               f"{rows[name]['dev_mean_mm']:.2f} / {rows[name]['dev_max_mm']:.2f} mm (model), compile {t_c:.0f} s, "
               f"run {t_r:.1f} s", flush=True)
