@@ -98,8 +98,8 @@ def make_round(env, learners: dict[str, Learner], seeds: dict[str, int]):
             metrics[name] = record_metrics(r)
         return new, metrics
 
-    # the printer is the run-heavy program (every print of a round): at XLA's default level even in
-    # a process that compiles at a lower one (the test suite, `fp_jax.jax_setup`)
+    # the prints are the run-heavy program: XLA's default backend level even in a process that
+    # lowers it (the test suite: 18 s a round at level 0 against 2-3 s at 3 on a 2-core CPU)
     return jax.jit(init), jax.jit(gather), jax.jit(printer, compiler_options=OPTIMIZED), jax.jit(scatter)
 
 
