@@ -14,6 +14,10 @@ Writes benchmarks/results/sysid_<split>_<task>_<tag>.json.
     python -m benchmarks.sysid_plants --split train --plants 2 --quick     # 2-core CPU
     python -m benchmarks.sysid_plants --case rendered    # tests/test_sysid.py's case, timed
 
+`--fit` names the fitted parameters (default `sysid.FIT_NAMES`); `--measured` the ranged ones the
+rig measures (a thermometer's t_air): set to each plant's true value, neither fitted nor counted
+among the held ones.
+
 `--case rendered`: the identification of `tests/test_sysid.py::rendered` (a 17 mm leaning line,
 4 moves, 1 s settle; h_conv 95, viscosity 4500, T_extrude 206, fitted from the nominal plant)
 with its trace, compile and run times apart and the report; writes
@@ -50,6 +54,8 @@ class SysIdBenchConfig:
     screen: int = 12  # identification screen per plant
     starts: int = 3  # Levenberg-Marquardt starts per plant
     iterations: int = 8  # Levenberg-Marquardt iterations
+    fit: tuple[str, ...] = sysid.FIT_NAMES  # the fitted parameters (the other ranged ones: held at the task's)
+    measured: tuple[str, ...] = ()  # ranged parameters the rig measures (e.g. t_air, a thermometer): true, not fitted
     tolerance: float = 0.10  # relative error that counts as recovered
     quick: bool = False  # 2-core CPU: 6 moves, 3 s settle, screen 4, 2 starts, 5 fan rounds
     case: str = "plants"  # plants (the plant set) or rendered (tests/test_sysid.py's case, timed)
@@ -64,6 +70,14 @@ class SysIdBenchConfig:
             raise ValueError(f"--split must be one of {plants.SPLITS}, got {self.split!r}")
         if self.case not in ("plants", "rendered"):
             raise ValueError(f"--case must be plants or rendered, got {self.case!r}")
+        try:
+            sysid.SysIdConfig(names=tuple(self.fit)).check()
+        except ValueError as e:
+            raise ValueError(f"--fit: {e}") from None
+        both = set(self.fit) & set(self.measured)
+        if both or not set(self.measured) <= set(sysid.REPORT_NAMES):
+            raise ValueError(f"--measured must name ranged plant parameters that are not fitted "
+                             f"({list(sysid.REPORT_NAMES)}), got {list(self.measured)}")
         if self.plants < 1 or not 0 < self.tolerance < 1:
             raise ValueError("need --plants >= 1 and 0 < --tolerance < 1")
         return self
@@ -134,18 +148,18 @@ def timed_rendered(a: SysIdBenchConfig, argv):
     print(f"[sysid] wrote {path}")
 
 
-def truth_costs(model, cfg: sysid.SysIdConfig, nominal, hidden_plas, recs, traces):
+def truth_costs(model, cfg: sysid.SysIdConfig, nominal, hidden_plas, recs, traces, pla0s):
     """(P, 2) cost (0.5 sum r^2, px^2, the fit's measure) of the model at each hidden plant's
     true values: [:, 0] every ranged parameter true, [:, 1] the fitted ones true and the rest at
-    the nominal values the fit held them at. Above the fit's cost by more than noise in column 0:
-    the model print itself differs from the rig's print (a bias no curvature can report); in
-    column 1 only: the held parameters move the fit."""
+    the values the fit held them at (`pla0s`, stacked per plant). Above the fit's cost by more
+    than noise in column 0: the model print itself differs from the rig's print (a bias no
+    curvature can report); in column 1 only: the held parameters move the fit."""
     names = sysid.REPORT_NAMES
     residuals = sysid.make_residuals(model, cfg, names)
     u_true = jax.vmap(lambda pla: sysid.to_unit(names, pla))(hidden_plas)
-    u_nom = sysid.to_unit(names, nominal.pla)
+    u_nom = jax.vmap(lambda pla: sysid.to_unit(names, pla))(pla0s)
     fitted = jnp.array([n in cfg.names for n in names])
-    u_held = jnp.where(fitted[None], u_true, u_nom[None])
+    u_held = jnp.where(fitted[None], u_true, u_nom)
 
     def cost(u, actions, states, trace):
         r = residuals(nominal, u, nominal.pla, actions, states, trace)
@@ -164,22 +178,26 @@ def main(argv=None):
     task = get_task(a.task)
     env = task.env(**({"n_steps": 6, "settle_s": 3.0} if a.quick else {}))
     nominal = env.make_params(task.plant())
-    cfg = sysid.SysIdConfig(screen=4 if a.quick else a.screen, starts=2 if a.quick else a.starts,
+    cfg = sysid.SysIdConfig(names=tuple(a.fit), screen=4 if a.quick else a.screen, starts=2 if a.quick else a.starts,
                             iterations=5 if a.quick else a.iterations).check()
     model = model_print.make_model(env, plan.PlanConfig().path_max_m(env, nominal.points))
     vals = plant_set(a.split, a.plants)
     # the material plant; the machine's settings (print speed, nozzle, release delay) stay the task's
     hidden = [{k: v for k, v in p.items() if k not in ("ve", "nozzle_radius", "release_s")} for p in vals]
-    stacked = jax.tree_util.tree_map(lambda *x: jnp.stack(x), *[plants.to_pla(h, nominal.pla) for h in hidden])
+    stack = lambda plas: jax.tree_util.tree_map(lambda *x: jnp.stack(x), *plas)  # noqa: E731
+    stacked = stack([plants.to_pla(h, nominal.pla) for h in hidden])
+    # what the fit starts from and holds: the task's plant, with the measured parameters true
+    pla0s = stack([nominal.pla.replace(**{n: h[n] for n in a.measured}) for h in hidden])
+    report_names = tuple(n for n in sysid.REPORT_NAMES if n not in a.measured)
     t0 = time.time()
     recs = jax.jit(jax.vmap(lambda pla: rollout.print_record(env, nominal.replace(pla=pla), env.feedforward)))(stacked)
     recs = jax.device_get(recs)
     t_print = time.time() - t0
-    ident = jax.jit(jax.vmap(sysid.make_identify(model, cfg), in_axes=(None, None, 0, 0, 0, 0)))
+    ident = jax.jit(jax.vmap(sysid.make_identify(model, cfg), in_axes=(None, 0, 0, 0, 0, 0)))
     keys = jax.random.split(jax.random.PRNGKey(a.seed), len(hidden))
     traces = (jnp.asarray(recs.trace_px)[:, None], jnp.asarray(recs.trace_valid)[:, None])
     t0 = time.time()
-    fits = jax.device_get(ident(nominal, nominal.pla, jnp.asarray(recs.actions)[:, None],
+    fits = jax.device_get(ident(nominal, pla0s, jnp.asarray(recs.actions)[:, None],
                                 jnp.asarray(recs.states)[:, None], keys, traces))
     t_id = time.time() - t0
     tag = a.tag or jax.default_backend()
@@ -188,20 +206,21 @@ def main(argv=None):
     fits_path = path.with_suffix(".fits.npz")  # the fits first: a failure after them loses nothing
     np.savez(fits_path, **{k: np.asarray(v) for k, v in dataclasses.asdict(fits).items()})
     print(f"[sysid] identification {t_id:.0f} s (incl. compile); fits in {fits_path}", flush=True)
-    # the jacobian over every ranged parameter at each fit: what the unfitted ones, held at their
-    # nominal values, do to the fitted ones (the report's std_held)
-    fitted = jax.vmap(lambda u: sysid.with_unit(cfg.names, nominal.pla, u))(jnp.asarray(fits.u))
+    # the jacobian over every ranged parameter that is not measured at each fit: what the unfitted
+    # ones, held at the task's values, do to the fitted ones (the report's std_held)
+    fitted = jax.vmap(lambda pla0, u: sysid.with_unit(cfg.names, pla0, u))(pla0s, jnp.asarray(fits.u))
     t0 = time.time()
-    jacs = jax.device_get(jax.jit(jax.vmap(sysid.make_jacobian(model, cfg), in_axes=(None, 0, 0, 0, 0, None)))(
+    jacs = jax.device_get(jax.jit(jax.vmap(sysid.make_jacobian(model, cfg, report_names),
+                                           in_axes=(None, 0, 0, 0, 0, None)))(
         nominal, fitted, jnp.asarray(recs.actions)[:, None], jnp.asarray(recs.states)[:, None], traces,
-        jnp.asarray(sysid.consider_steps(cfg, nominal.pla))))
+        jnp.asarray(sysid.consider_steps(cfg, nominal.pla, report_names))))
     t_jac = time.time() - t0
-    c_truth = truth_costs(model, cfg, nominal, stacked, recs, traces)
+    c_truth = truth_costs(model, cfg, nominal, stacked, recs, traces, pla0s)
     rows, hits, claimed = [], {n: 0 for n in cfg.names}, {n: 0 for n in cfg.names}
     for i, h in enumerate(hidden):
         fit = jax.tree_util.tree_map(lambda x: x[i], fits)
         pla_i = jax.tree_util.tree_map(lambda x: x[i], fitted)
-        rep = sysid.curvature(cfg.names, fit, jacs[i], cfg=cfg, pla=pla_i)["fitted"]
+        rep = sysid.curvature(cfg.names, fit, jacs[i], report_names, cfg=cfg, pla=pla_i)["fitted"]
         row = {"plant": h, "describe": plants.describe(h), "ff_dev_mean_mm": 1e3 * float(recs.dev_mean_m[i]),
                "ff_dev_max_mm": 1e3 * float(recs.dev_max_m[i]), "ff_diverged": bool(recs.diverged[i]),
                "rms_px": float(fit.rms_px), "cost": float(fit.cost), "cost_at_truth": float(c_truth[i, 0]),

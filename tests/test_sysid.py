@@ -146,6 +146,17 @@ def test_search_finds_a_known_minimum_inside_and_on_the_box():
     np.testing.assert_allclose(np.asarray(fit.u), best.x, atol=2e-3)
 
 
+def test_search_fits_more_than_four_parameters():
+    """Six parameters (2P = 12 trial points a round, more than the damping ladder and one valley
+    direction fill): the search reaches the known minimum of a linear residual with an ill-scaled
+    pair of coordinates."""
+    a6 = jnp.eye(6).at[4, 5].set(0.9) * jnp.array([3.0, 1.0, 2.0, 0.5, 1.0, 0.3])[:, None]
+    target = jnp.array([0.3, 0.6, 0.45, 0.7, 0.2, 0.55])
+    fit = _analytic(lambda x: a6 @ (x - target), _grid(6, 12), iterations=20)
+    np.testing.assert_allclose(np.asarray(fit.u), np.asarray(target), atol=1e-3)
+    assert float(fit.cost) < 1e-6 and np.all(np.diff(np.asarray(fit.history)) <= 0)
+
+
 def test_search_follows_a_curved_valley_to_its_floor():
     """A banana valley (Rosenbrock in the box: r = (10 (u1 - u0^2), u0 - 0.8), floor at
     u = (0.8, 0.64)) from a screen far along it: the search reaches the floor."""

@@ -10,9 +10,10 @@ and compiled once, whatever the number of rounds. A round is, per start, one of:
 - jacobian: the central-difference stencil u +- h e_i (2P points) at the current point;
 - fan: 2P trial points from the current point: Levenberg-Marquardt steps for a ladder of damping
   values (lam x `LADDER`) and steps of +-reach and +-reach/3 along the weakest eigenvector of
-  J^T J (the flat valley, where a damped step moves least). The best of them is taken if it
-  lowers the cost (lam becomes its rung's, reach doubles if a valley step won); if none does,
-  lam x 10 and reach / 2. A move is followed by a jacobian round at the new point;
+  J^T J (the flat valley, where a damped step moves least; with P > 4 the next-weakest ones fill
+  the 2P points). The best of them is taken if it lowers the cost (lam becomes its rung's, reach
+  doubles if a valley step won); if none does, lam x 10 and reach / 2. A move is followed by a
+  jacobian round at the new point;
 - probe: at a point where the search would stop (converged: the Gauss-Newton decrease predicted
   there, 0.5 g^T (J^T J)^-1 g, is at most `tol` px^2; or lam above `lam_max`: no descent found),
   2P points at +-1 (then +-3, ...) times the 1-sigma distance along every eigenvector of J^T J.
@@ -114,11 +115,13 @@ def _fan(u, r, jac, lam, reach):
     steps = jax.vmap(lambda l: _lm_step(jtj, g, free, l))(lams)
     big = 1e6 * (jnp.trace(jtj) + 1.0)  # held coordinates are never the weak direction
     _, v = jnp.linalg.eigh(jtj * jnp.outer(free, free) + jnp.diag(1.0 - free) * big)
-    weak = v[:, 0]
     lengths = reach * jnp.asarray([1.0, -1.0, 1.0 / 3.0, -1.0 / 3.0], u.dtype)
-    steps = jnp.concatenate([steps, lengths[:, None] * weak[None, :]], 0)[: 2 * p]
+    # the weakest direction first; with more than 4 parameters the next-weakest fill the 2P rows
+    n_dirs = max(1, -(-(2 * p - len(LADDER)) // len(lengths)))
+    valley = (lengths[None, :, None] * v[:, :n_dirs].T[:, None, :]).reshape(-1, p)
+    steps = jnp.concatenate([steps, valley], 0)[: 2 * p]
     trial = jnp.clip(u + jnp.clip(steps, -0.3, 0.3), 0.0, 1.0)
-    lam_of = jnp.concatenate([lams, jnp.full(4, lam, u.dtype)])[: 2 * p]
+    lam_of = jnp.concatenate([lams, jnp.full(valley.shape[0], lam, u.dtype)])[: 2 * p]
     is_weak = jnp.arange(2 * p) >= len(LADDER)
     return trial, lam_of, is_weak
 
