@@ -93,7 +93,9 @@ def test_emissions_sit_on_the_grid(setup):
 
 def test_model_print_follows_the_env(setup):
     """The model print of the feedforward actions and the env's print of them: same settled
-    strand within 0.15 mm (the two place substeps differently; both resolve dt <= dt_max)."""
+    strand within 0.05 mm (the two place the moves' substeps differently, both at dt <= dt_max;
+    the settle is the env's: a settle at 4.5 ms instead of the env's 5 ms leaves 0.076 mm, the
+    env's 0.022 mm)."""
     env, params, _, model = setup
     rec = jax.jit(lambda p: rollout.print_record(env, p, env.feedforward))(params)
     s, _ = jax.jit(lambda p: model_print.simulate(model, p, p.pla, p.feedforward))(params)
@@ -101,7 +103,7 @@ def test_model_print_follows_the_env(setup):
     n = int(min(np.asarray(mask).sum(), np.asarray(rec.mask).sum()))
     assert n >= 6
     gap = np.linalg.norm(np.asarray(nodes)[: n + 1] - np.asarray(rec.nodes)[: n + 1], axis=-1)
-    assert gap.max() < 1.5e-4, gap
+    assert gap.max() < 5e-5, gap
     assert float(rec.dev_max_m) > 5e-4  # the feedforward print sags: the comparison is not trivial
 
 

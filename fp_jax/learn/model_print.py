@@ -24,7 +24,9 @@ each emission happens m grid substeps after the previous one (a move end that fa
 a substep past a threshold emits there instead; the segment is l long all the same). The
 timings are smooth in the plan. The substep count is static: `Model.path_max_m` bounds the path,
 and grid points beyond the path's end are zero-length substeps (dt = 0, no travel, no
-extrusion: no-ops). The settle follows as in the env.
+extrusion: no-ops). The settle follows as in the env: its substeps at the env's settle dt (a
+collapsing strand's settled shape moves by millimetres with the settle's dt), after zero-length
+substeps that round the settle up to whole chunks.
 
 The print is run as a scan over chunks of `chunk` substeps, each under `jax.checkpoint`, so
 reverse mode stores one strand state per chunk and recomputes a chunk at a time.
@@ -53,9 +55,9 @@ class Model:
 
     ds_m: grid spacing in arc length (m), l / m; substeps_per_segment: m; n_grid: grid
     points (path substeps besides the n_steps move ends); settle_substeps: substeps of the settle
-    of settle_s seconds; chunk: substeps per checkpointed chunk (n_grid + n_steps and
-    settle_substeps are multiples of it); release_s: how long the nozzle holds the tip into the
-    settle where the params do not say (`EnvParams.release_s` does)."""
+    of settle_s seconds (the env's count); chunk: substeps per checkpointed chunk (n_grid +
+    n_steps and settle_rows are multiples of it); release_s: how long the nozzle holds the tip
+    into the settle where the params do not say (`EnvParams.release_s` does)."""
 
     n_steps: int
     ds_m: float
@@ -75,6 +77,12 @@ class Model:
     def n_path(self) -> int:
         return self.n_grid + self.n_steps
 
+    @property
+    def settle_rows(self) -> int:
+        """Rows of the settle in the schedule: settle_substeps rounded up to whole chunks (the
+        first rows zero-length)."""
+        return self.chunk * -(-self.settle_substeps // self.chunk)
+
 
 def make_model(env, path_max_m: float, chunk: int = 64) -> Model:
     """The `Model` of `env`'s task for nozzle paths up to `path_max_m` metres (host side).
@@ -88,8 +96,8 @@ def make_model(env, path_max_m: float, chunk: int = 64) -> Model:
     ds = seg / m
     n_path = int(math.ceil(path_max_m / ds)) + 1 + env.n_steps
     n_path = chunk * int(math.ceil(n_path / chunk))
-    # the settle at the env's settle dt (the released strand only droops and cools)
-    ks = chunk * int(math.ceil(math.ceil(env.settle_s / env.settle_dt_max - 1e-9) / chunk))
+    # the settle in the env's substeps (the released strand only droops and cools)
+    ks = int(env.settle_substeps)
     return Model(n_steps=env.n_steps, ds_m=ds, substeps_per_segment=m, n_grid=n_path - env.n_steps,
                  settle_s=float(env.settle_s), settle_substeps=ks, chunk=chunk,
                  release_s=float(getattr(env, "release_s", 0.0)))
@@ -168,8 +176,11 @@ def simulate(model: Model, params, pla: sim.PLA, actions, frames: bool = False, 
     if frames:
         observe = lambda st: (sim.centre_line(fil, st), st.radius, st.active)  # noqa: E731
     if settle:  # one scan over moves and settle: one compiled substep body
-        sched = sim.concat(sched, sim.settle_schedule(fil, actions[-1, :2], model.settle_s, model.settle_substeps,
-                                                      release_s=getattr(params, "release_s", model.release_s)))
+        end = actions[-1, :2]
+        pad = model.settle_rows - model.settle_substeps  # zero-length rows: whole chunks
+        rest = sim.Schedule(jnp.broadcast_to(end, (pad, 2)), jnp.zeros(pad), jnp.zeros(pad, bool), jnp.ones(pad, bool))
+        sched = sim.concat(sched, rest, sim.settle_schedule(fil, end, model.settle_s, model.settle_substeps,
+                                                            release_s=getattr(params, "release_s", model.release_s)))
     state, trace = _run_chunks(model, fil, pla, state, sched, observe)
     if not frames:
         return state, None
