@@ -51,13 +51,13 @@ class SysIdBenchConfig:
     task: str = "straight_line"  # a built-in task
     split: str = "train"  # plants: train (a seeded sample) or heldout (the fixed held-out set)
     plants: int = 4  # how many plants
-    screen: int = 12  # identification screen per plant
-    starts: int = 3  # Levenberg-Marquardt starts per plant
-    iterations: int = 8  # Levenberg-Marquardt iterations
+    screen: int | None = None  # identification screen per plant (default 12; --quick: 4)
+    starts: int | None = None  # Levenberg-Marquardt starts per plant (default 3; --quick: 2)
+    iterations: int | None = None  # Levenberg-Marquardt fan rounds at most (default 8; --quick: 5)
     fit: tuple[str, ...] = sysid.FIT_NAMES  # the fitted parameters (the other ranged ones: held at the task's)
     measured: tuple[str, ...] = ()  # ranged parameters the rig measures (e.g. t_air, a thermometer): true, not fitted
     tolerance: float = 0.10  # relative error that counts as recovered
-    quick: bool = False  # 2-core CPU: 6 moves, 3 s settle, screen 4, 2 starts, 5 fan rounds
+    quick: bool = False  # 2-core CPU: 6 moves, 3 s settle (and the search's quick defaults)
     case: str = "plants"  # plants (the plant set) or rendered (tests/test_sysid.py's case, timed)
     seed: int = 0
     tag: str | None = None  # results file suffix (default: the backend)
@@ -71,9 +71,9 @@ class SysIdBenchConfig:
         if self.case not in ("plants", "rendered"):
             raise ValueError(f"--case must be plants or rendered, got {self.case!r}")
         try:
-            sysid.SysIdConfig(names=tuple(self.fit)).check()
+            self.sysid_config()
         except ValueError as e:
-            raise ValueError(f"--fit: {e}") from None
+            raise ValueError(f"--fit / --screen / --starts / --iterations: {e}") from None
         both = set(self.fit) & set(self.measured)
         if both or not set(self.measured) <= set(sysid.REPORT_NAMES):
             raise ValueError(f"--measured must name ranged plant parameters that are not fitted "
@@ -81,6 +81,12 @@ class SysIdBenchConfig:
         if self.plants < 1 or not 0 < self.tolerance < 1:
             raise ValueError("need --plants >= 1 and 0 < --tolerance < 1")
         return self
+
+    def sysid_config(self) -> sysid.SysIdConfig:
+        """The identification's settings (the search's defaults: full, or --quick's)."""
+        pick = lambda v, full, quick: v if v is not None else (quick if self.quick else full)  # noqa: E731
+        return sysid.SysIdConfig(names=tuple(self.fit), screen=pick(self.screen, 12, 4), starts=pick(self.starts, 3, 2),
+                                 iterations=pick(self.iterations, 8, 5)).check()
 
 
 def plant_set(split: str, n: int) -> list[dict]:
@@ -114,7 +120,7 @@ def rendered_case(starts: int = 2, iterations: int = 8):
 def timed_rendered(a: SysIdBenchConfig, argv):
     """--case rendered: trace, compile and run of the identification apart, and the report."""
     t0 = time.time()
-    _, nominal, hidden, rec, cfg, model = rendered_case(a.starts, a.iterations)
+    _, nominal, hidden, rec, cfg, model = rendered_case(a.starts or 2, a.iterations or 8)
     t_print = time.time() - t0
     traces = (jnp.asarray(rec.trace_px)[None], jnp.asarray(rec.trace_valid)[None])
     args = (nominal, nominal.pla, jnp.asarray(rec.actions)[None], jnp.asarray(rec.states)[None],
@@ -178,8 +184,7 @@ def main(argv=None):
     task = get_task(a.task)
     env = task.env(**({"n_steps": 6, "settle_s": 3.0} if a.quick else {}))
     nominal = env.make_params(task.plant())
-    cfg = sysid.SysIdConfig(names=tuple(a.fit), screen=4 if a.quick else a.screen, starts=2 if a.quick else a.starts,
-                            iterations=5 if a.quick else a.iterations).check()
+    cfg = a.sysid_config()
     model = model_print.make_model(env, plan.PlanConfig().path_max_m(env, nominal.points))
     vals = plant_set(a.split, a.plants)
     # the material plant; the machine's settings (print speed, nozzle, release delay) stay the task's
