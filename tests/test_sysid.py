@@ -42,27 +42,6 @@ def test_config_names_the_bad_setting():
         sysid.SysIdConfig(screen=2, starts=3).check()
     with pytest.raises(ValueError, match="huber_px"):
         sysid.SysIdConfig(huber_px=0.0).check()
-    with pytest.raises(ValueError, match="grid2_levels"):
-        sysid.SysIdConfig(names=("h_conv", "t_extrude"), grid2_levels=3).check()
-
-
-def test_screen_grids_cover_each_stratum():
-    """Per stratum of the melt temperature, the screen is a regular grid over h_conv, and with
-    grid2_levels the full product with that many levels of the viscosity; the rest nominal."""
-    nominal = jnp.array([0.5, 0.4, 0.5, 0.6])
-    one, st1 = sysid.screen_points(sysid.SysIdConfig(screen=4, starts=2).check(), nominal, jax.random.PRNGKey(0))
-    chex.assert_shape(one, (16, 4))
-    np.testing.assert_allclose(np.asarray(one[:8, 0]), (np.arange(8) + 0.5) / 8, rtol=1e-6)
-    np.testing.assert_allclose(np.asarray(one[:, 1]), 0.4)
-    np.testing.assert_allclose(np.asarray(one[:, 2]), np.repeat([0.25, 0.75], 8))
-    two, st2 = sysid.screen_points(sysid.SysIdConfig(screen=48, starts=2, grid2_levels=3).check(), nominal,
-                                   jax.random.PRNGKey(0))
-    chex.assert_shape(two, (48, 4))
-    for j in range(2):
-        pts = np.asarray(two)[np.asarray(st2) == j]
-        pairs = {(round(float(h) * 16), round(float(v) * 6)) for h, v in pts[:, :2]}
-        assert pairs == {(2 * a + 1, 2 * b + 1) for a in range(8) for b in range(3)}
-        np.testing.assert_allclose(pts[:, 3], 0.6)
 
 
 def test_unit_coordinates_round_trip_and_bounds():

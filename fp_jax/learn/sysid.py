@@ -25,10 +25,9 @@ Search (`fp_jax.learn.sysid_search`): a screen, then a fan Levenberg-Marquardt f
 screened plants, with trial points along the weakest Fisher direction and probes at +-1 and +-3
 sigma along every one where it would stop; every model print runs in one vmapped batch of
 starts x 2P points inside one loop, so the model compiles once. The screen is a regular grid over
-h_conv (`grid_name`) with the other parameters nominal (or, with `grid2_levels`, crossed with
-levels of the melt viscosity): sag grows roughly as (v / h)^4, so the cost's basin is narrow in
-h_conv (about +-15 % on the leaning line) and flat beyond it, where a local search from a random
-start stalls. With several starts, start j begins from the best grid
+h_conv (`grid_name`) with the other parameters nominal: sag grows roughly as (v / h)^4, so the
+cost's basin is narrow in h_conv (about +-15 % on the leaning line) and flat beyond it, where a
+local search from a random start stalls. With several starts, start j begins from the best grid
 point with the melt temperature (`strata_name`) in the j-th slice of its range: the settled
 shape leaves a flat valley along (viscosity, T_extrude) with separate basins (on the leaning
 line of `tests/test_sysid.py`, 11 C apart at costs within 0.02 px^2), and one start finds one.
@@ -102,8 +101,6 @@ class SysIdConfig:
     settled_scale_px: float = 3.0  # scale of the settled frame's saturating (Cauchy) loss
     trace_weight: float = 1.0  # weight of the settled 2-D reading, where the prints have one (0: unused)
     grid_name: str = "h_conv"  # the screen is a grid over this fitted parameter (others nominal); else random
-    grid2_name: str = "viscosity_extrude"  # with grid2_levels > 1: the screen's second grid axis
-    grid2_levels: int = 1  # levels of grid2_name in the screen (1: held at the nominal value)
     strata_name: str = "t_extrude"  # with several starts: one per slice of this parameter's range
 
     def check(self) -> "SysIdConfig":
@@ -114,9 +111,6 @@ class SysIdConfig:
             if n not in REPORT_NAMES:
                 raise ValueError(f"cannot fit {n!r}: the fitted names are plant PLA fields with a range in "
                                  f"fp_jax.sim.plants.RANGES: {list(REPORT_NAMES)}")
-        if self.grid2_levels < 1 or (self.grid2_levels > 1 and self.grid2_name not in self.names):
-            raise ValueError(f"SysIdConfig.grid2_levels must be >= 1, and > 1 only for a fitted grid2_name "
-                             f"({self.grid2_name!r} of {self.names})")
         if self.screen < 1 or not 1 <= self.starts <= self.screen or self.iterations < 0 or self.probes < 0:
             raise ValueError("SysIdConfig needs screen >= 1, 1 <= starts <= screen, iterations >= 0 and probes >= 0")
         for name in ("huber_px", "sigma_px", "damping", "resolution", "fd_step", "settled_scale_px", "converge"):
@@ -271,11 +265,10 @@ class Fit:
 
 def screen_points(cfg: SysIdConfig, nominal_u, key) -> tuple[jax.Array, jax.Array]:
     """((M, P) screened plants, (M,) stratum of each). With `grid_name` fitted: per stratum j <
-    starts, a grid over `grid_name` (x `grid2_levels` levels of `grid2_name`, the fastest index)
-    with `strata_name` at the centre of the j-th of `starts` equal slices of its range (one start:
-    nominal) and the others nominal; else the nominal plant and random ones (no strata). M is
-    `screen` rounded up to whole batches of starts x 2P (`fp_jax.learn.sysid_search`: a batch's
-    spare slots screen more plants at no cost)."""
+    starts, a grid over `grid_name` with `strata_name` at the centre of the j-th of `starts` equal
+    slices of its range (one start: nominal) and the others nominal; else the nominal plant and
+    random ones (no strata). M is `screen` rounded up to whole batches of starts x 2P
+    (`fp_jax.learn.sysid_search`: a batch's spare slots screen more plants at no cost)."""
     p = len(cfg.names)
     e = cfg.starts * 2 * p
     m = e * (-(-cfg.screen // e))
@@ -284,13 +277,8 @@ def screen_points(cfg: SysIdConfig, nominal_u, key) -> tuple[jax.Array, jax.Arra
         return jnp.concatenate([nominal_u[None], rand], 0), None
     n = m // cfg.starts
     stratum = jnp.repeat(jnp.arange(cfg.starts), n)
-    k2 = min(cfg.grid2_levels, n)
-    n1 = -(-n // k2)
-    i = jnp.arange(n)
     u = jnp.tile(nominal_u[None], (m, 1)).at[:, cfg.names.index(cfg.grid_name)].set(
-        jnp.tile(((i // k2).astype(jnp.float32) + 0.5) / n1, cfg.starts))
-    if k2 > 1:
-        u = u.at[:, cfg.names.index(cfg.grid2_name)].set(jnp.tile(((i % k2).astype(jnp.float32) + 0.5) / k2, cfg.starts))
+        jnp.tile((jnp.arange(n, dtype=jnp.float32) + 0.5) / n, cfg.starts))
     if cfg.starts > 1 and cfg.strata_name in cfg.names:
         u = u.at[:, cfg.names.index(cfg.strata_name)].set((stratum.astype(jnp.float32) + 0.5) / cfg.starts)
     return u, stratum
