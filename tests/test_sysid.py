@@ -308,10 +308,10 @@ def rendered():
 
 
 @pytest.mark.xfail(strict=True, reason=(
-    "known limit of the data: the settled shape leaves basins along (h_conv, viscosity, T_extrude) "
-    "whose costs differ by less than 1 sigma (0.125 px^2): the two starts end at T 217.7 (0.7745 px^2) "
-    "and at 0.7896 px^2, a start next to the truth stays at T 206.4 (0.759); within noise h_conv spans "
-    "95-111 and T 206-218, and the report calls none of the four identified"))
+    "known limit of the data: the settled shape leaves a flat valley along (viscosity, T_extrude): the "
+    "fit ends at T 208.1 (2.1 C off; the report's 1-sigma 12 C, the reach of the points within noise) "
+    "and viscosity 2647 (true 4500), cost 1.302 px^2 against the other start's 1.406; h_conv 101.6 "
+    "(+7 %, called identified at +-3.2)"))
 def test_identification_recovers_a_rendered_plant(rendered):
     """From the camera states and the settled 2-D reading of one print, fitting four parameters
     from the nominal plant: h_conv within 10 % and the melt temperature within 2 deg C, the fit
