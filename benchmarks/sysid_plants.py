@@ -54,6 +54,7 @@ class SysIdBenchConfig:
     screen: int | None = None  # identification screen per plant (default 12; --quick: 4)
     starts: int | None = None  # Levenberg-Marquardt starts per plant (default 3; --quick: 2)
     iterations: int | None = None  # Levenberg-Marquardt fan rounds at most (default 8; --quick: 5)
+    fd_step: float = sysid.SysIdConfig.fd_step  # the jacobian's central-difference step, normalised coordinates
     fit: tuple[str, ...] = sysid.FIT_NAMES  # the fitted parameters (the other ranged ones: held at the task's)
     measured: tuple[str, ...] = ()  # ranged parameters the rig measures (e.g. t_air, a thermometer): true, not fitted
     tolerance: float = 0.10  # relative error that counts as recovered
@@ -73,7 +74,7 @@ class SysIdBenchConfig:
         try:
             self.sysid_config()
         except ValueError as e:
-            raise ValueError(f"--fit / --screen / --starts / --iterations: {e}") from None
+            raise ValueError(f"--fit / --screen / --starts / --iterations / --fd-step: {e}") from None
         both = set(self.fit) & set(self.measured)
         if both or not set(self.measured) <= set(sysid.REPORT_NAMES):
             raise ValueError(f"--measured must name ranged plant parameters that are not fitted "
@@ -86,7 +87,7 @@ class SysIdBenchConfig:
         """The identification's settings (the search's defaults: full, or --quick's)."""
         pick = lambda v, full, quick: v if v is not None else (quick if self.quick else full)  # noqa: E731
         return sysid.SysIdConfig(names=tuple(self.fit), screen=pick(self.screen, 12, 4), starts=pick(self.starts, 3, 2),
-                                 iterations=pick(self.iterations, 8, 5)).check()
+                                 iterations=pick(self.iterations, 8, 5), fd_step=self.fd_step).check()
 
 
 def plant_set(split: str, n: int) -> list[dict]:
