@@ -177,10 +177,10 @@ def simulate(model: Model, params, pla: sim.PLA, actions, frames: bool = False, 
         observe = lambda st: (sim.centre_line(fil, st), st.radius, st.active)  # noqa: E731
     if settle:  # one scan over moves and settle: one compiled substep body
         end = actions[-1, :2]
-        pad = model.settle_rows - model.settle_substeps  # zero-length rows: whole chunks
-        rest = sim.Schedule(jnp.broadcast_to(end, (pad, 2)), jnp.zeros(pad), jnp.zeros(pad, bool), jnp.ones(pad, bool))
-        sched = sim.concat(sched, rest, sim.settle_schedule(fil, end, model.settle_s, model.settle_substeps,
-                                                            release_s=getattr(params, "release_s", model.release_s)))
+        pad = model.settle_rows - model.settle_substeps  # a dwell of 0 s in these rows: whole chunks
+        rest = [sim.dwell_schedule(fil, end, 0.0, pad)] if pad else []
+        sched = sim.concat(sched, *rest, sim.settle_schedule(fil, end, model.settle_s, model.settle_substeps,
+                                                             release_s=getattr(params, "release_s", model.release_s)))
     state, trace = _run_chunks(model, fil, pla, state, sched, observe)
     if not frames:
         return state, None
