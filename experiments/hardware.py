@@ -5,6 +5,15 @@ camera. Logs per episode and writes metrics.json, reward_curve.png, episodes.png
     python -m experiments.hardware [--rig sim] [--plant rig|train] [--episodes 10] [--resume]
     python -m experiments.hardware --rig gcode --port /dev/ttyUSB0 --camera 0 [--crop 0,0,200,200]
     python -m experiments.hardware --load-policy runs/<sim run>/policy   # start from a sim policy
+    python -m experiments.hardware --method ilc [--rig sim|gcode ...]    # another method on the rig
+
+`--method ddpg` (default) is the paper's DDPG with state references, learning on the rig (the
+hardware loop: checkpoints, `--resume`). The held-out evaluation's open-loop methods
+(`--method feedforward|ilc|ilc_rows|ilc_slow|plan`, `experiments.evaluate`) print on the same rig
+through `experiments.plan_rig.RigPrinter` (the same calibration, OpenCV state, action clip and
+safety layer), one print per episode; metrics.json (rewritten after every print, so a failed run
+keeps the prints it made) and prints.png (the settled strand of every print) go to the run
+directory.
 
 On a failure (serial timeout, firmware error, camera fault, refused command, Ctrl-C) the rig is
 stopped, the last completed episode is checkpointed and the message says what failed; exit
@@ -14,16 +23,27 @@ status 1 (130 for Ctrl-C). `--resume` continues from the newest checkpoint.
 from __future__ import annotations
 
 import dataclasses
+import json
 import math
 import sys
+import time
+from pathlib import Path
 
 from experiments.cli import parse as parse_config
 from experiments.cli import run_dir
 from fp_jax.hardware import loop
+from fp_jax.hardware.config import preflight
 from fp_jax.perception.camera import Crop
 from fp_jax.jax_setup import enable_compilation_cache
 from fp_jax.learn import ddpg, train
-from fp_jax.task.tasks import TASKS
+from fp_jax.task.tasks import TASKS, get_task
+
+
+OPEN_LOOP_METHODS = ("feedforward", "ilc", "ilc_rows", "ilc_slow", "plan")
+"""Methods of the held-out evaluation whose policy depends on the move index only (the rig printer
+runs open-loop policies), so they print on a rig as they print in the evaluation."""
+
+METHODS = ("ddpg",) + OPEN_LOOP_METHODS
 
 
 @dataclasses.dataclass(frozen=True)
@@ -31,6 +51,7 @@ class HardwareConfig:
     """Settings of a hardware run (flags of the same names)."""
 
     rig: str = "sim"  # sim (the simulated rig, runs on a CPU) or gcode (a real arm and camera)
+    method: str = "ddpg"  # ddpg (the paper's, learning on the rig) or feedforward, ilc, ilc_rows, ilc_slow, plan
     plant: str = "rig"  # sim rig only: rig = its own plant, unseen in training; train = the training default
     port: str | None = None  # gcode rig: serial port (/dev/ttyUSB0, socket://host:port, ...)
     baud: int = 250000  # gcode rig: baud rate
@@ -58,6 +79,11 @@ class HardwareConfig:
             raise ValueError(f"--rig must be sim or gcode, got {self.rig!r}")
         if self.plant not in ("rig", "train"):
             raise ValueError(f"--plant must be rig or train, got {self.plant!r}")
+        if self.method not in METHODS:
+            raise ValueError(f"--method must be one of {', '.join(METHODS)}, got {self.method!r}")
+        if self.method != "ddpg" and (self.resume or self.load_policy is not None or not self.learn):
+            raise ValueError(f"--resume, --load-policy and --no-learn belong to --method ddpg (the DDPG loop), "
+                             f"not to --method {self.method}")
         if self.rig == "gcode" and (self.port is None or self.camera is None):
             raise ValueError("--rig gcode needs --port and --camera")
         for name, lo in (("episodes", 1), ("n_steps", 2), ("updates_per_step", 0), ("seed", 0), ("baud", 1)):
@@ -145,6 +171,69 @@ def open_rig(ns: HardwareConfig, env):
     return loop.Rig(arm=g.arm, extruder=g.extruder, camera=camera, limits=limits)
 
 
+class _RecordingPrinter:
+    """A printer that hands every record to `on_print` as soon as it exists."""
+
+    def __init__(self, printer, on_print):
+        self._printer, self._on_print = printer, on_print
+
+    budget = property(lambda self: self._printer.budget)
+    used = property(lambda self: self._printer.used)
+
+    def __call__(self, policy_fn, policy_params=None):
+        rec = self._printer(policy_fn, policy_params)
+        self._on_print(rec)
+        return rec
+
+
+def run_method(ns: HardwareConfig, config: loop.LoopConfig, env, rig, log=print) -> list:
+    """`ns.method` (one of `OPEN_LOOP_METHODS`) for `ns.episodes` prints on `rig`; writes
+    metrics.json after every print and prints.png at the end. Returns the per-print summaries.
+    The method knows the task's nominal plant only; the rig prints on its own."""
+    import jax
+
+    from experiments import plan as plan_exp
+    from experiments import plan_rig
+    from experiments.evaluate import LEARNERS, PROTOCOL_METHODS
+    from fp_jax.learn import learners, methods
+
+    out = Path(config.out_dir) / config.name
+    preflight(config, env, getattr(rig, "limits", env.workspace))
+    task = get_task(ns.task, ns.curve_points)
+    printer = plan_rig.RigPrinter(rig, env, task.plant(extrusion_speed=env.ve), ns.episodes, task=ns.task,
+                                  curve_points=ns.curve_points, temp_c=ns.temp,
+                                  operator_prompt=ns.rig == "gcode" or ns.prompt)
+    params = printer.params
+    prints: list = []
+    t0 = time.time()
+
+    def write():
+        summary = {"config": dataclasses.asdict(ns) | {"ve": env.ve, "n_steps": env.n_steps, "settle_s": env.settle_s},
+                   "method": ns.method, "rig_plant": None if ns.rig == "gcode" else ns.plant,
+                   "device": str(jax.devices()[0]), "wall_s": time.time() - t0, "prints": prints}
+        (out / "metrics.json").write_text(json.dumps(summary, indent=1))
+
+    def on_print(rec):
+        p = plan_exp.print_summary(env, params, rec)
+        prints.append(p)
+        write()
+        known = math.isfinite(p["dev_mean_mm"])
+        log(f"[{config.name}] {ns.method} print {len(prints)}/{ns.episodes}: "
+            + (f"settled distance {p['dev_mean_mm']:.2f} / {p['dev_max_mm']:.2f} mm (mean / max), " if known else "")
+            + f"final Eq. 12 {p['reward_final']:.3f}, camera-seen error {p['seen_error_mean_mm']:.2f} mm"
+            + (" DIVERGED" if p["diverged"] else ""))
+
+    case = methods.Case(env=env, nominal=params)
+    if ns.method in PROTOCOL_METHODS:
+        method = PROTOCOL_METHODS[ns.method]
+    else:
+        method = learners.as_method(lambda c: LEARNERS[ns.method](c, None))
+    records = method(case, _RecordingPrinter(printer, on_print), ns.episodes, jax.random.PRNGKey(ns.seed))
+    plan_exp.figure(out / "prints.png", env, params, records, f"{ns.method} on the {ns.rig} rig")
+    log(f"[{config.name}] wall {time.time() - t0:.0f} s; wrote {out / 'metrics.json'} and {out / 'prints.png'}")
+    return prints
+
+
 def main(argv=None) -> int:
     ns = parse(argv)
     run_dir(ns.out, f"hardware_{ns.rig}")  # checked before anything is computed or moved
@@ -160,6 +249,23 @@ def main(argv=None) -> int:
     except Exception as e:  # noqa: BLE001 - report any failure to open the rig
         print(f"cannot open the {ns.rig} rig: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
+    if ns.method != "ddpg":
+        try:
+            run_method(ns, config, env, rig)
+        except KeyboardInterrupt:
+            print(f"[{config.name}] interrupted; the rig is stopped and the prints made so far are in metrics.json",
+                  file=sys.stderr)
+            return 130
+        except ValueError as e:  # refused settings or a move outside the rig's limits, before or while printing
+            print(f"error: [{config.name}] refused: {e}", file=sys.stderr)
+            return 2
+        except Exception as e:  # noqa: BLE001 - a rig, camera or method failure: the rig is already stopped
+            print(f"[{config.name}] {ns.method} failed: {type(e).__name__}: {e}; the rig is stopped and the prints "
+                  f"made so far are in metrics.json", file=sys.stderr)
+            return 1
+        finally:
+            rig.close()
+        return 0
     try:
         result = loop.run(rig, config, env=env)
     except loop.LoopFailure as e:
