@@ -55,6 +55,7 @@ class SysIdBenchConfig:
     starts: int | None = None  # Levenberg-Marquardt starts per plant (default 3; --quick: 2)
     iterations: int | None = None  # Levenberg-Marquardt fan rounds at most (default 8; --quick: 5)
     fd_step: float = sysid.SysIdConfig.fd_step  # the jacobian's central-difference step, normalised coordinates
+    strata: str | None = None  # with several starts: one per slice of this fitted parameter's range (default t_extrude)
     fit: tuple[str, ...] = sysid.FIT_NAMES  # the fitted parameters (the other ranged ones: held at the task's)
     measured: tuple[str, ...] = ()  # ranged parameters the rig measures (e.g. t_air, a thermometer): true, not fitted
     tolerance: float = 0.10  # relative error that counts as recovered
@@ -79,6 +80,8 @@ class SysIdBenchConfig:
         if both or not set(self.measured) <= set(sysid.REPORT_NAMES):
             raise ValueError(f"--measured must name ranged plant parameters that are not fitted "
                              f"({list(sysid.REPORT_NAMES)}), got {list(self.measured)}")
+        if self.strata is not None and self.strata not in self.fit:
+            raise ValueError(f"--strata must be one of the fitted parameters {list(self.fit)}, got {self.strata!r}")
         if self.plants < 1 or not 0 < self.tolerance < 1:
             raise ValueError("need --plants >= 1 and 0 < --tolerance < 1")
         return self
@@ -87,7 +90,8 @@ class SysIdBenchConfig:
         """The identification's settings (the search's defaults: full, or --quick's)."""
         pick = lambda v, full, quick: v if v is not None else (quick if self.quick else full)  # noqa: E731
         return sysid.SysIdConfig(names=tuple(self.fit), screen=pick(self.screen, 12, 4), starts=pick(self.starts, 3, 2),
-                                 iterations=pick(self.iterations, 8, 5), fd_step=self.fd_step).check()
+                                 iterations=pick(self.iterations, 8, 5), fd_step=self.fd_step,
+                                 strata_name=self.strata or sysid.SysIdConfig.strata_name).check()
 
 
 def plant_set(split: str, n: int) -> list[dict]:
