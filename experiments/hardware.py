@@ -234,6 +234,32 @@ def run_method(ns: HardwareConfig, config: loop.LoopConfig, env, rig, log=print)
     return prints
 
 
+def _main_method(ns: HardwareConfig, config: loop.LoopConfig, env, rig) -> int:
+    """`run_method` with the loop's exit statuses: 0, 2 (refused: settings, a move outside the
+    limits), 130 (Ctrl-C), 1 (any other failure); the rig is stopped on any failure."""
+    from fp_jax.hardware import rig_steps
+
+    kept = f"prints made before it, if any, are in {Path(config.out_dir) / config.name / 'metrics.json'}"
+    try:
+        run_method(ns, config, env, rig)
+        return 0
+    except BaseException as e:  # noqa: BLE001 - stop the rig, then say what failed
+        problems = rig_steps.stop_rig(rig)
+        stopped = "the rig is stopped" if not problems else "stopping the rig failed: " + "; ".join(problems)
+        if isinstance(e, KeyboardInterrupt):
+            print(f"[{config.name}] interrupted; {stopped}; {kept}", file=sys.stderr)
+            return 130
+        if isinstance(e, ValueError):  # refused settings, or a move outside the rig's limits
+            print(f"error: [{config.name}] refused: {e}; {stopped}; {kept}", file=sys.stderr)
+            return 2
+        if not isinstance(e, Exception):
+            raise
+        print(f"[{config.name}] {ns.method} failed: {type(e).__name__}: {e}; {stopped}; {kept}", file=sys.stderr)
+        return 1
+    finally:
+        rig.close()
+
+
 def main(argv=None) -> int:
     ns = parse(argv)
     run_dir(ns.out, f"hardware_{ns.rig}")  # checked before anything is computed or moved
@@ -250,22 +276,7 @@ def main(argv=None) -> int:
         print(f"cannot open the {ns.rig} rig: {type(e).__name__}: {e}", file=sys.stderr)
         return 1
     if ns.method != "ddpg":
-        try:
-            run_method(ns, config, env, rig)
-        except KeyboardInterrupt:
-            print(f"[{config.name}] interrupted; the rig is stopped and the prints made so far are in metrics.json",
-                  file=sys.stderr)
-            return 130
-        except ValueError as e:  # refused settings or a move outside the rig's limits, before or while printing
-            print(f"error: [{config.name}] refused: {e}", file=sys.stderr)
-            return 2
-        except Exception as e:  # noqa: BLE001 - a rig, camera or method failure: the rig is already stopped
-            print(f"[{config.name}] {ns.method} failed: {type(e).__name__}: {e}; the rig is stopped and the prints "
-                  f"made so far are in metrics.json", file=sys.stderr)
-            return 1
-        finally:
-            rig.close()
-        return 0
+        return _main_method(ns, config, env, rig)
     try:
         result = loop.run(rig, config, env=env)
     except loop.LoopFailure as e:
