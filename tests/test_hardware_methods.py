@@ -15,14 +15,19 @@ from fp_jax.task import curves
 from fp_jax.task import env as env_lib
 
 
+def _short_line():
+    """tests/test_plan_rig.py's env: a short line, 3 moves, a 1 s settle."""
+    return env_lib.PrintEnv(curve=curves.straight_line(end=(0.004, 0.012)), n_steps=3, settle_s=1.0,
+                            correction_m=5e-4, v_min_frac=0.9)
+
+
 @pytest.fixture(scope="module")
 def ilc_run(tmp_path_factory):
     """ILC for two prints on the simulated rig (its own plant, unseen by the method) through
     `hardware.run_method`, on the short line of tests/test_plan_rig.py (the same rig programs)."""
     out = tmp_path_factory.mktemp("hw_ilc")
     ns = hardware.HardwareConfig(method="ilc", episodes=2, n_steps=3, settle_s=1.0, out=str(out)).check()
-    env = env_lib.PrintEnv(curve=curves.straight_line(end=(0.004, 0.012)), n_steps=3, settle_s=1.0,
-                           correction_m=5e-4, v_min_frac=0.9)
+    env = _short_line()
     rig = plan_rig.sim_rig(env, sim_rig.rig_pla(env.ve))
     try:
         prints = hardware.run_method(ns, hardware.make_config(ns), env, rig, log=lambda s: None)
@@ -90,8 +95,7 @@ def test_a_failure_mid_run_keeps_the_prints_made(tmp_path, monkeypatch):
 
     monkeypatch.setattr(plan_rig.rig_steps, "background_frame", failing)
     ns = hardware.HardwareConfig(method="feedforward", episodes=2, n_steps=3, settle_s=1.0, out=str(tmp_path)).check()
-    env = env_lib.PrintEnv(curve=curves.straight_line(end=(0.004, 0.012)), n_steps=3, settle_s=1.0,
-                           correction_m=5e-4, v_min_frac=0.9)
+    env = _short_line()
     rig = plan_rig.sim_rig(env, sim_rig.rig_pla(env.ve))
     try:
         with pytest.raises(plan_rig.CameraError, match="injected"):
