@@ -125,8 +125,8 @@ def rendered_case(starts: int = 2, iterations: int = 8):
 def timed_rendered(a: SysIdBenchConfig, argv):
     """--case rendered: trace, compile and run of the identification apart, and the report."""
     t0 = time.time()
-    _, nominal, hidden, rec, cfg, model = rendered_case(2 if a.starts is None else a.starts,
-                                                        8 if a.iterations is None else a.iterations)
+    given = {k: v for k, v in (("starts", a.starts), ("iterations", a.iterations)) if v is not None}
+    _, nominal, hidden, rec, cfg, model = rendered_case(**given)
     t_print = time.time() - t0
     traces = (jnp.asarray(rec.trace_px)[None], jnp.asarray(rec.trace_valid)[None])
     args = (nominal, nominal.pla, jnp.asarray(rec.actions)[None], jnp.asarray(rec.states)[None],

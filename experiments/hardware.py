@@ -125,8 +125,6 @@ def parse(argv=None) -> HardwareConfig:
 
 
 def make_config(ns: HardwareConfig) -> loop.LoopConfig:
-    from pathlib import Path
-
     kw = {}
     if ns.calibration_points:
         kw["calibration_points"] = calibration_points(ns.calibration_points)
@@ -197,7 +195,7 @@ def run_method(ns: HardwareConfig, config: loop.LoopConfig, env, rig, log=print)
     from experiments.evaluate import LEARNERS, PROTOCOL_METHODS
     from fp_jax.learn import learners, methods
 
-    out = Path(config.out_dir) / config.name
+    out = config.run_path
     preflight(config, env, getattr(rig, "limits", env.workspace))
     task = get_task(ns.task, ns.curve_points)
     printer = plan_rig.RigPrinter(rig, env, task.plant(extrusion_speed=env.ve), ns.episodes, task=ns.task,
@@ -239,7 +237,7 @@ def _main_method(ns: HardwareConfig, config: loop.LoopConfig, env, rig) -> int:
     limits), 130 (Ctrl-C), 1 (any other failure); the rig is stopped on any failure."""
     from fp_jax.hardware import rig_steps
 
-    kept = f"prints made before it, if any, are in {Path(config.out_dir) / config.name / 'metrics.json'}"
+    kept = f"prints made before it, if any, are in {config.run_path / 'metrics.json'}"
     try:
         run_method(ns, config, env, rig)
         return 0

@@ -109,8 +109,13 @@ class LoopConfig:
             raise ValueError(f"LoopConfig.keep_checkpoints must be an int >= 1, got {self.keep_checkpoints!r}")
 
     @property
+    def run_path(self) -> Path:
+        """The run directory: out_dir / name."""
+        return Path(self.out_dir) / self.name
+
+    @property
     def checkpoint_path(self) -> Path:
-        return Path(self.checkpoint_dir) if self.checkpoint_dir else Path(self.out_dir) / self.name / "checkpoints"
+        return Path(self.checkpoint_dir) if self.checkpoint_dir else self.run_path / "checkpoints"
 
 
 def make_env(config: LoopConfig) -> PrintEnv:
@@ -243,5 +248,5 @@ def preflight(config: LoopConfig, env: PrintEnv, limits: Workspace) -> None:
             check_move(limits, *config.background_xz, config.travel_speed_m_s)
     except ValueError as e:
         raise ValueError(f"refused before the first move: {e}") from None
-    check_writable(Path(config.out_dir) / config.name, "the run directory")
+    check_writable(config.run_path, "the run directory")
     check_writable(config.checkpoint_path, "the checkpoint directory")

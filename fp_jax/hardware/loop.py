@@ -174,7 +174,7 @@ def run(rig, config: LoopConfig, env: PrintEnv | None = None, policy: ddpg.DDPGS
     env = make_env(config) if env is None else env
     limits = getattr(rig, "limits", Workspace())
     preflight(config, env, limits)
-    out = Path(config.out_dir) / config.name
+    out = config.run_path
     with checkpoint.RunLock(out):
         return _run_locked(rig, config, env, policy, prompt, log, limits, out)
 
