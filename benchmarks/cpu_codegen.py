@@ -42,6 +42,11 @@ class CodegenBenchConfig:
             raise ValueError(f"--tridiag must be among {METHODS}, got {self.tridiag}")
         if not self.fusion_emitters or any(f not in ("on", "off") for f in self.fusion_emitters):
             raise ValueError(f"--fusion-emitters must be among on, off, got {self.fusion_emitters}")
+        from fp_jax.jax_setup import xla_knows_flag
+
+        if "off" in self.fusion_emitters and not xla_knows_flag("--xla_cpu_use_fusion_emitters"):
+            raise ValueError("--fusion-emitters off: this jaxlib's XLA has no --xla_cpu_use_fusion_emitters flag "
+                             "(it has only the fusion emitters)")
         if self.repeats < 1 or self.grad_substeps < 1:
             raise ValueError("need --repeats >= 1 and --grad-substeps >= 1")
         return self

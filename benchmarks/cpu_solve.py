@@ -22,6 +22,7 @@ import time
 
 from benchmarks.subprocess_measure import measure_in_process, write_result
 from experiments.cli import parse, run_dir
+from fp_jax.jax_setup import XLA_CPU_FLAGS, xla_knows_flag
 
 YNN_OFF = "--xla_cpu_experimental_ynn_fusion_type="
 
@@ -92,7 +93,7 @@ def _measure_in_process(args, ynn: str) -> list[dict]:
     if ynn == "on":  # fp_jax's other defaults, without the YNNPACK flag
         env["FP_JAX_XLA_DEFAULTS"] = "0"
         kept = [f for f in env.get("XLA_FLAGS", "").split() if not f.startswith(YNN_OFF[:-1])]
-        env["XLA_FLAGS"] = " ".join(kept + ["--xla_cpu_use_fusion_emitters=false"])
+        env["XLA_FLAGS"] = " ".join(kept + [f for f in XLA_CPU_FLAGS if f != YNN_OFF and xla_knows_flag(f)])
     return measure_in_process("benchmarks.cpu_solve", f"measure({args.task!r}, {list(args.variants)!r}, {args.repeats})",
                               env, f"YNNPACK {ynn}")
 

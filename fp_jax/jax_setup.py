@@ -7,6 +7,8 @@ set in XLA_FLAGS when `fp_jax` is imported, before the CPU backend starts).
 
 from __future__ import annotations
 
+import functools
+import mmap
 import os
 from pathlib import Path
 
@@ -25,14 +27,34 @@ _DEFAULT_CACHE = Path(__file__).resolve().parents[1] / ".jax_cache"
 XLA_CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_experimental_ynn_fusion_type=")
 
 
-def set_xla_cpu_flags(environ=os.environ) -> str:
-    """Add each of `XLA_CPU_FLAGS` to environ["XLA_FLAGS"] unless XLA_FLAGS already sets that
-    flag (a user's own value wins); `FP_JAX_XLA_DEFAULTS=0` leaves XLA_FLAGS alone. Takes effect
-    only before the process's first JAX computation. Returns the XLA_FLAGS value."""
+@functools.lru_cache(maxsize=None)
+def xla_knows_flag(flag: str) -> bool:
+    """Whether the installed jaxlib's XLA defines `flag` (a name such as "--xla_cpu_foo" or
+    "--xla_cpu_foo=value"): XLA aborts the process on an unknown flag in XLA_FLAGS, and flags come
+    and go between releases (jaxlib 0.11 dropped the legacy CPU emitter and its flag). Looked up
+    as a string in jaxlib's shared libraries (tens of ms); False when none can be read."""
+    import jaxlib  # the package only: no backend starts
+
+    name = flag.split("=")[0].lstrip("-").encode()
+    for lib in sorted(Path(jaxlib.__file__).parent.glob("*.so*")):
+        try:
+            with open(lib, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
+                if m.find(name) >= 0:
+                    return True
+        except (OSError, ValueError):
+            continue
+    return False
+
+
+def set_xla_cpu_flags(environ=os.environ, known=xla_knows_flag) -> str:
+    """Add each of `XLA_CPU_FLAGS` that this jaxlib's XLA knows (`known`) to environ["XLA_FLAGS"]
+    unless XLA_FLAGS already sets that flag (a user's own value wins); `FP_JAX_XLA_DEFAULTS=0`
+    leaves XLA_FLAGS alone. Takes effect only before the process's first JAX computation.
+    Returns the XLA_FLAGS value."""
     flags = environ.get("XLA_FLAGS", "")
     if environ.get("FP_JAX_XLA_DEFAULTS", "1") != "0":
         for flag in XLA_CPU_FLAGS:
-            if flag.split("=")[0] not in flags:
+            if flag.split("=")[0] not in flags and known(flag):
                 flags = f"{flags} {flag}".strip()
         environ["XLA_FLAGS"] = flags
     return flags

@@ -20,10 +20,22 @@ def test_xla_cpu_flags_are_added_once_and_a_users_own_value_wins():
     own = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
     assert jax_setup.set_xla_cpu_flags(own).split() == ["--xla_cpu_use_fusion_emitters=true",
                                                         *jax_setup.XLA_CPU_FLAGS[1:]]
+    # a flag this jaxlib's XLA does not define is left out (XLA would abort the process on it)
+    assert jax_setup.set_xla_cpu_flags({}, known=lambda f: f != jax_setup.XLA_CPU_FLAGS[0]).split() == [
+        *jax_setup.XLA_CPU_FLAGS[1:]]
     off = {"FP_JAX_XLA_DEFAULTS": "0"}
     assert jax_setup.set_xla_cpu_flags(off) == "" and "XLA_FLAGS" not in off
     # importing fp_jax set them in this process (before its first computation)
-    assert all(f.split("=")[0] in os.environ.get("XLA_FLAGS", "") for f in jax_setup.XLA_CPU_FLAGS)
+    assert all(f.split("=")[0] in os.environ.get("XLA_FLAGS", "")
+               for f in jax_setup.XLA_CPU_FLAGS if jax_setup.xla_knows_flag(f))
+
+
+def test_xla_flag_lookup_reads_this_jaxlib():
+    """The lookup finds a flag every XLA has and not a made-up one; the CPU flags of this jaxlib
+    (whichever it knows) parse: a computation runs in this process, which imported fp_jax."""
+    assert jax_setup.xla_knows_flag("--xla_backend_optimization_level=3")
+    assert not jax_setup.xla_knows_flag("--xla_cpu_no_such_flag_fp_jax=1")
+    assert float(jax.jit(lambda x: x + 1)(jnp.float32(1))) == 2.0
 
 
 def test_backend_optimization_level_is_added_once_and_a_users_own_value_wins():
