@@ -7,8 +7,6 @@ set in XLA_FLAGS when `fp_jax` is imported, before the CPU backend starts).
 
 from __future__ import annotations
 
-import functools
-import mmap
 import os
 from pathlib import Path
 
@@ -27,23 +25,20 @@ _DEFAULT_CACHE = Path(__file__).resolve().parents[1] / ".jax_cache"
 XLA_CPU_FLAGS = ("--xla_cpu_use_fusion_emitters=false", "--xla_cpu_experimental_ynn_fusion_type=")
 
 
-@functools.lru_cache(maxsize=None)
-def xla_knows_flag(flag: str) -> bool:
-    """Whether the installed jaxlib's XLA defines `flag` (a name such as "--xla_cpu_foo" or
-    "--xla_cpu_foo=value"): XLA aborts the process on an unknown flag in XLA_FLAGS, and flags come
-    and go between releases (jaxlib 0.11 dropped the legacy CPU emitter and its flag). Looked up
-    as a string in jaxlib's shared libraries (tens of ms); False when none can be read."""
+# The jaxlib releases whose XLA has each flag (XLA aborts the process on an unknown flag in
+# XLA_FLAGS, and a removed flag's name stays in the library as a proto field, so the library
+# cannot be searched for it): both were measured on jaxlib 0.10; jaxlib 0.11 aborts on the first.
+XLA_CPU_FLAGS_BEFORE = {"--xla_cpu_use_fusion_emitters": (0, 11), "--xla_cpu_experimental_ynn_fusion_type": (0, 11)}
+
+
+def xla_knows_flag(flag: str, jaxlib_version: str | None = None) -> bool:
+    """Whether the installed (or the given) jaxlib's XLA has `flag` of `XLA_CPU_FLAGS` (a name
+    "--xla_cpu_foo" or "--xla_cpu_foo=value"); False for a flag not in `XLA_CPU_FLAGS_BEFORE`."""
     import jaxlib  # the package only: no backend starts
 
-    name = flag.split("=")[0].lstrip("-").encode()
-    for lib in sorted(Path(jaxlib.__file__).parent.glob("*.so*")):
-        try:
-            with open(lib, "rb") as fh, mmap.mmap(fh.fileno(), 0, access=mmap.ACCESS_READ) as m:
-                if m.find(name) >= 0:
-                    return True
-        except (OSError, ValueError):
-            continue
-    return False
+    before = XLA_CPU_FLAGS_BEFORE.get(flag.split("=")[0])
+    version = tuple(int(p) for p in (jaxlib_version or jaxlib.__version__).split(".")[:2])
+    return before is not None and version < before
 
 
 def set_xla_cpu_flags(environ=os.environ, known=xla_knows_flag) -> str:

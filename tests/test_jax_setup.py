@@ -30,11 +30,13 @@ def test_xla_cpu_flags_are_added_once_and_a_users_own_value_wins():
                for f in jax_setup.XLA_CPU_FLAGS if jax_setup.xla_knows_flag(f))
 
 
-def test_xla_flag_lookup_reads_this_jaxlib():
-    """The lookup finds a flag every XLA has and not a made-up one; the CPU flags of this jaxlib
-    (whichever it knows) parse: a computation runs in this process, which imported fp_jax."""
-    assert jax_setup.xla_knows_flag("--xla_backend_optimization_level=3")
-    assert not jax_setup.xla_knows_flag("--xla_cpu_no_such_flag_fp_jax=1")
+def test_xla_cpu_flags_only_for_the_jaxlib_that_has_them():
+    """jaxlib 0.10's XLA has both CPU flags, 0.11's not (it aborts on the fusion-emitter flag);
+    a flag outside the table is never added; this process, which imported fp_jax, parsed its
+    flags (a computation runs)."""
+    assert all(jax_setup.xla_knows_flag(f, "0.10.2") for f in jax_setup.XLA_CPU_FLAGS)
+    assert not any(jax_setup.xla_knows_flag(f, "0.11.2") for f in jax_setup.XLA_CPU_FLAGS)
+    assert not jax_setup.xla_knows_flag("--xla_cpu_no_such_flag=1", "0.10.2")
     assert float(jax.jit(lambda x: x + 1)(jnp.float32(1))) == 2.0
 
 
