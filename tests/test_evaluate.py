@@ -80,16 +80,29 @@ def test_feedforward_repeats_and_the_headroom_is_not_worse(result):
         assert min(head) <= ff[0] + 1e-6  # the search's population holds the feedforward plan
 
 
-def test_batched_rows_equal_the_method_protocol(result, tiny):
+def test_batched_rows_equal_the_method_protocol(result, tiny, monkeypatch):
     cfg, csv, _ = tiny
     task = get_task(None, str(csv))
     env = evaluate.case_env(task, cfg)
     nominal = env.make_params(task.plant())
     vals, plas = evaluate.heldout(cfg.plants, nominal.pla)
-    hidden = nominal.replace(pla=jax.tree_util.tree_map(lambda x: x[0], plas))
     case = methods.Case(env, nominal)
     method = learners.as_method(lambda c: learners.ilc_learner(c))
-    rows = evaluate.protocol_rows("ilc_protocol", method, case, "tiny_line", vals, plas,
+    # the Printers protocol_rows makes (one per plant) and the records the method returns, for the
+    # budget checks below (no further prints of their own)
+    printers, records = [], []
+
+    class RecordingPrinter(methods.Printer):
+        def __init__(self, *args, **kwargs):
+            super().__init__(*args, **kwargs)
+            printers.append(self)
+
+    def recording(case, printer, n_prints, key):
+        records.append(method(case, printer, n_prints, key))
+        return records[-1]
+
+    monkeypatch.setattr(methods, "Printer", RecordingPrinter)
+    rows = evaluate.protocol_rows("ilc_protocol", recording, case, "tiny_line", vals, plas,
                                   dataclasses.replace(cfg, seeds=1))
     assert [(r["plant"], r["print"]) for r in rows] == [(p, k) for p in range(cfg.plants) for k in range(1, cfg.prints + 1)]
     got = np.array([r["dev_mean_mm"] for r in rows]).reshape(cfg.plants, cfg.prints)
@@ -103,9 +116,10 @@ def test_batched_rows_equal_the_method_protocol(result, tiny):
     ff = np.array([[r["dev_mean_mm"] for r in result["rows"] if r["method"] == "feedforward" and r["plant"] == p]
                    for p in range(cfg.plants)])
     assert np.all(np.abs(got[:, 1:] - ff[:, 1:]) > 0.1 * ff[:, 1:])  # and ILC's step moved the print
-    printer = methods.Printer(env, hidden, budget=cfg.prints)
-    recs = method(case, printer, cfg.prints, jax.random.PRNGKey(0))
-    assert printer.used == cfg.prints
+    # plant 0's printer (a budget of cfg.prints): the method used it all, and one more print is refused
+    assert len(printers) == cfg.plants and len(records) == cfg.plants
+    printer, recs = printers[0], records[0]
+    assert printer.used == cfg.prints and len(recs) == cfg.prints
     chex.assert_shape(recs[0].trace_px, (256, 2))
     with pytest.raises(RuntimeError, match="budget"):
         printer(learners.policy_fn(env), learners.plan_params(env, jnp.zeros((3, 3)), env.action_scale))
@@ -164,8 +178,11 @@ def test_experiment_entry_point_trains_ddpg_and_compares_noise_free_prints(tiny,
     from fp_jax.task import rollout
 
     _, csv, _ = tiny
+    # one update per step, not 16: the 6 transitions per seed of 2 episodes of 3 moves stay below the
+    # buffer's warmup (16), so no update runs either way, but the vmapped seeds compute every masked
+    # update of the static maximum; the prints and metrics are the same
     argv = ["--curve-points", str(csv), "--episodes", "2", "--n-steps", "3", "--seeds", "2",
-            "--out", str(tmp_path / "exp")]
+            "--hyper.updates-per-step", "1", "--out", str(tmp_path / "exp")]
     common.main("straight_line", argv=argv)
     from PIL import Image
 
