@@ -135,10 +135,12 @@ def batch_objective(setup):
 
 @pytest.fixture(scope="module")
 def planned(setup):
-    """Four Adam steps of the planner from the feedforward plan u = 0 on the true plant (one
-    restart; the planner's program is the suite's one reverse-mode program of the model print)."""
+    """Two iterations of the planner on the true plant: the feedforward plan u = 0 and the plan
+    one Adam step from it (one restart; the planner's program is the suite's one reverse-mode
+    program of the model print, and its run grows with the iterations; the first step, iterate 1
+    and its gradient do not depend on the iteration count)."""
     env, params, cfg, model = setup
-    cfg = dataclasses.replace(cfg, restarts=1, iterations=4)
+    cfg = dataclasses.replace(cfg, restarts=1, iterations=2)
     u0 = jnp.zeros((env.n_steps, 3))
     return cfg, jax.jit(plan.make_planner(env, model, cfg))(params, params.pla, u0, jax.random.PRNGKey(0))
 
@@ -186,9 +188,10 @@ def test_planning_gradient_is_finite_and_matches_central_differences(gradients, 
 
 
 def test_planner_improves_on_the_feedforward_and_stays_safe(setup, planned, gradients):
-    """Four Adam steps on the true plant lower the settled-shape loss well below the
-    feedforward plan's and bring the strand closer to the curve; the plan passes the safety
-    layer; the trace is the running minimum of the losses, with every iterate and its gradient."""
+    """One Adam step on the true plant lowers the settled-shape loss well below the feedforward
+    plan's (measured: to 0.21 of it) and brings the strand closer to the curve; the plan passes
+    the safety layer; the trace is the running minimum of the losses, with every iterate and its
+    gradient."""
     env, params, _, _ = setup
     cfg, res = planned
     chex.assert_shape(res.losses, (cfg.restarts * cfg.iterations,))

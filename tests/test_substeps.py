@@ -33,6 +33,12 @@ def sim():
     return F.build(CFG, PLA)
 
 
+@pytest.fixture(scope="module")
+def move_while(sim):
+    """A move at its own count ("while"), one program for the tests that run one."""
+    return jax.jit(lambda s, c: F.move(sim, PLA, s, c, "while"))
+
+
 def _start(sim):
     return F.init(sim, PLA, jnp.zeros(2))
 
@@ -56,12 +62,11 @@ def _tip_height(fil, run):
     return f
 
 
-def test_own_count_move_equals_a_step_at_that_count(sim):
+def test_own_count_move_equals_a_step_at_that_count(sim, move_while):
     """sim.move (the "while" and the differentiable "scan" loop) == sim.step of a SimConfig whose
     budget is the move's own count, in value and (for "scan") in reverse-mode derivative: the
     budget's rows past the count are exact no-ops."""
     ref = F.build(dataclasses.replace(CFG, substeps=K_OWN), PLA)
-    move_while = jax.jit(lambda s, c: F.move(sim, PLA, s, c, "while"))
     vg = jax.value_and_grad
     vg_scan = jax.jit(lambda s, c: vg(_tip_height(sim, lambda c: F.move(sim, PLA, s, c, "scan")), has_aux=True)(c))
     vg_ref = jax.jit(lambda s, c: vg(_tip_height(ref, lambda c: F.step(ref, PLA, s, c)), has_aux=True)(c))
@@ -85,8 +90,8 @@ def test_own_count_move_equals_a_step_at_that_count(sim):
     chex.assert_trees_all_close(g_scan, g_ref, rtol=2e-3, atol=1e-5 * scale)
 
 
-def test_move_longer_than_the_budget_reports_dt_exceeded(sim):
-    s = jax.jit(lambda s, c: F.move(sim, PLA, s, c, "while"))(_start(sim), jnp.array([0.0, 1.2e-3, VE / 2], jnp.float32))
+def test_move_longer_than_the_budget_reports_dt_exceeded(sim, move_while):
+    s = move_while(jax.device_put(_start(sim), jax.devices()[0]), jnp.array([0.0, 1.2e-3, VE / 2], jnp.float32))
     assert bool(s.dt_exceeded)  # 0.24 s needs 96 substeps at dt_max; the budget is 40
 
 
@@ -103,12 +108,14 @@ def test_run_schedule_errors(sim):
 @pytest.fixture(scope="module")
 def env_runs():
     """A 3-move straight-line print with a short settle, each move at its own count ("while"),
-    unbatched and batched (vmap over two copies), and at the budget ("fixed")."""
-    from fp_jax.task import rollout
+    unbatched and batched (vmap over two copies), and at the budget ("fixed"). The task's line
+    at 0.4 of its length (same lean, 14 segments instead of 32: smaller, faster programs)."""
+    from fp_jax.task import curves, rollout
 
+    task = dataclasses.replace(TASKS["straight_line"], curve=curves.straight_line((0.006, 0.016)))
     out = {}
     for loop in ("while", "fixed"):
-        env = TASKS["straight_line"].env(n_steps=3, settle_s=0.05, substep_loop=loop)
+        env = task.env(n_steps=3, settle_s=0.05, substep_loop=loop)
         params = env.make_params()
 
         def run(params, env=env):
