@@ -133,7 +133,8 @@ def test_env_step_batched_equals_unbatched(env_runs):
     env, params, (strand, reward) = env_runs["while"]
     vm_strand, vm_reward = env_runs["vmap"]
     for i in range(2):
-        # float32 rounding differs under vmap (measured: 5e-6 on the reward, 1 um on the nodes)
+        # float32 rounding differs under vmap (measured: 1e-6 on the reward, 2e-9 m on the nodes here;
+        # 5e-6 and 1 um on the task's full-length line)
         chex.assert_trees_all_close(jax.tree_util.tree_map(lambda x: x[i], vm_reward), reward, atol=1e-4)
         one = jax.tree_util.tree_map(lambda x: x[i], vm_strand)
         chex.assert_trees_all_close(F.centre_line(params.sim, one), F.centre_line(params.sim, strand), atol=5e-6)
@@ -147,7 +148,8 @@ def test_env_step_batched_equals_unbatched(env_runs):
 
 def test_own_counts_change_the_print_less_than_dt_halving(env_runs):
     """Each move at its own count (dt at most dt_max) vs the budget of the slowest move (a finer
-    dt): the settled shape moves by far less than 2 % of the strand's extent."""
+    dt): the settled shape moves by far less than 2 % of the strand's extent (measured: 0.19 %,
+    and 1.9e-4 on the reward)."""
     _, params, (strand, reward) = env_runs["while"]
     _, _, (strand_fixed, reward_fixed) = env_runs["fixed"]
     a, b = F.centre_line(params.sim, strand), F.centre_line(params.sim, strand_fixed)
