@@ -197,16 +197,20 @@ def update_step(env, state: ddpg.DDPGState, batch: Transition, cfg: PrintDDPG, t
 
 
 def learn(env, state: ddpg.DDPGState, buffer, key, cfg: PrintDDPG, n_updates: int):
-    """`n_updates` updates on batches from `buffer` (none before it holds max(warmup, batch))."""
+    """`n_updates` updates on batches from `buffer` (none before it holds max(warmup, batch)).
+    A loop whose trip count is 0 before then: vmapped over learners it runs as many updates as
+    the readiest one needs (none while every buffer is short), where a scan would compute them all."""
     ready = buffer.size >= max(cfg.warmup, cfg.batch_size)
     actor_ready = buffer.count >= cfg.actor_warmup
+    keys = jax.random.split(key, n_updates)
+    n = jnp.where(ready, n_updates, 0)
 
-    def body(s, k):
-        batch = replay.sample(buffer, k, cfg.batch_size)
-        s2, _ = update_step(env, s, batch, cfg, actor_ready)
-        return jax.tree_util.tree_map(lambda a, b: jnp.where(ready, a, b), s2, s), None
+    def body(c):
+        i, s = c
+        batch = replay.sample(buffer, keys[i], cfg.batch_size)
+        return i + 1, update_step(env, s, batch, cfg, actor_ready)[0]
 
-    return jax.lax.scan(body, state, jax.random.split(key, n_updates))[0]
+    return jax.lax.while_loop(lambda c: c[0] < n, body, (jnp.int32(0), state))[1]
 
 
 def ou_sequence(key, n, hyper: ddpg.Hyper, episode) -> jax.Array:
