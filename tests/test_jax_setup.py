@@ -10,16 +10,17 @@ from fp_jax import jax_setup
 
 
 def test_xla_cpu_flags_are_added_once_and_a_users_own_value_wins():
+    every = lambda f: True  # noqa: E731  (as on a jaxlib whose XLA has every flag)
     env = {}
-    flags = jax_setup.set_xla_cpu_flags(env)
+    flags = jax_setup.set_xla_cpu_flags(env, known=every)
     assert all(f in flags.split() for f in jax_setup.XLA_CPU_FLAGS) and env["XLA_FLAGS"] == flags
-    assert jax_setup.set_xla_cpu_flags(env) == flags  # idempotent
+    assert jax_setup.set_xla_cpu_flags(env, known=every) == flags  # idempotent
     env = {"XLA_FLAGS": "--xla_force_host_platform_device_count=4"}
-    assert jax_setup.set_xla_cpu_flags(env).split() == ["--xla_force_host_platform_device_count=4",
-                                                        *jax_setup.XLA_CPU_FLAGS]
+    assert jax_setup.set_xla_cpu_flags(env, known=every).split() == ["--xla_force_host_platform_device_count=4",
+                                                                     *jax_setup.XLA_CPU_FLAGS]
     own = {"XLA_FLAGS": "--xla_cpu_use_fusion_emitters=true"}
-    assert jax_setup.set_xla_cpu_flags(own).split() == ["--xla_cpu_use_fusion_emitters=true",
-                                                        *jax_setup.XLA_CPU_FLAGS[1:]]
+    assert jax_setup.set_xla_cpu_flags(own, known=every).split() == ["--xla_cpu_use_fusion_emitters=true",
+                                                                     *jax_setup.XLA_CPU_FLAGS[1:]]
     # a flag this jaxlib's XLA does not define is left out (XLA would abort the process on it)
     assert jax_setup.set_xla_cpu_flags({}, known=lambda f: f != jax_setup.XLA_CPU_FLAGS[0]).split() == [
         *jax_setup.XLA_CPU_FLAGS[1:]]
