@@ -32,6 +32,7 @@ import itertools
 import json
 import time
 from pathlib import Path
+from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -158,11 +159,14 @@ def make_learners(case: Case, cfg: EvalConfig, pretrained_state=None) -> tuple[d
     return lrn, seeds
 
 
-def protocol_rows(name: str, method, case: Case, task_name: str, vals: list, plas, cfg: EvalConfig) -> list[dict]:
+def protocol_rows(name: str, method, case: Case, task_name: str, vals: list, plas, cfg: EvalConfig,
+                  on_plant: Callable[[list[dict]], None] | None = None) -> list[dict]:
     """Rows of a `Method` run behind a `Printer` on each plant (`cfg.seeds` seeds each for the
-    methods in SEEDED, else one)."""
+    methods in SEEDED, else one); `on_plant(rows so far)` after each plant (a slow method's run
+    stopped part-way keeps the plants it finished)."""
     rows = []
     for p in range(len(vals)):
+        t0 = time.time()
         hidden = case.nominal.replace(pla=jax.tree_util.tree_map(lambda x: x[p], plas))
         for s in range(cfg.seeds if name in SEEDED else 1):
             printer = methods.Printer(case.env, hidden, budget=cfg.prints)
@@ -170,6 +174,11 @@ def protocol_rows(name: str, method, case: Case, task_name: str, vals: list, pla
             for k, r in enumerate(recs):
                 m = jax.device_get(rounds.record_metrics(r))
                 rows.append(_row(name, task_name, p, s, k, vals, lambda key: m[key]))
+        last = [f"{r['dev_mean_mm']:.2f}" if not r["diverged"] else "diverged" for r in rows if r["plant"] == p]
+        print(f"[{task_name}] {name}: plant {p + 1}/{len(vals)} ({time.time() - t0:.0f} s): settled deviation (mm) "
+              f"by print {' -> '.join(last)}", flush=True)
+        if on_plant is not None:
+            on_plant(rows)
     return rows
 
 
@@ -371,7 +380,8 @@ def run(cfg: EvalConfig) -> dict:
         for m in cfg.methods:
             if m not in LEARNERS:
                 save(cfg, out_dir, rows, done, meta, walls, t_start)
-                rows += protocol_rows(m, PROTOCOL_METHODS[m], case, task.name, vals, plas, cfg)
+                rows += protocol_rows(m, PROTOCOL_METHODS[m], case, task.name, vals, plas, cfg,
+                                      on_plant=lambda part: save(cfg, out_dir, rows + part, done, meta, walls, t_start))
         result = save(cfg, out_dir, rows, done, meta, walls, t_start)
     names = [t.name for t in tasks]
     summary = result["summary"]
