@@ -186,8 +186,7 @@ def _row(label, task_name, p, s, k, vals, at) -> dict:
     return {"method": label, "task": task_name, "plant": p, "seed": s, "print": k + 1,
             "dev_mean_mm": 1e3 * float(at("dev_mean_m")), "dev_max_mm": 1e3 * float(at("dev_max_m")),
             "reward_mean": float(at("reward_mean")), "reward_final": float(at("reward_final")),
-            "diverged": bool(at("diverged")), "split": "heldout",
-            "plant_params": {k2: v2 for k2, v2 in vals[p].items() if k2 != "ve"}}
+            "diverged": bool(at("diverged")), "split": "heldout"}
 
 
 def case_rows(task_name: str, vals: list, out: dict, lrn: dict) -> list[dict]:
@@ -223,7 +222,10 @@ def summarise(rows: list[dict], tasks: list[str], n_plants: int, prints: int) ->
     """Per task and method: per plant the median (over seeds) settled deviation at the last print
     and at print 5, its change against the feedforward print, and the goal fractions: plants
     halved (over the plants whose feedforward print did not fail), the Eq. 12 gain where the
-    feedforward print sags >= 2 mm, within 1 mm by print 5 where the headroom reaches 1 mm."""
+    feedforward print sags >= 2 mm, within 1 mm by print 5 where the headroom reaches 1 mm; and
+    per print the median over all plants with a failed print ranked worst (a median over the
+    printed plants only would move with which plants failed: on a strand near tearing, identical
+    actions tear in one batch entry and not in another on a GPU)."""
     out = {}
     methods = sorted({r["method"] for r in rows})
     for t in tasks:
@@ -235,7 +237,8 @@ def summarise(rows: list[dict], tasks: list[str], n_plants: int, prints: int) ->
         for m in methods:
             if m == "headroom" or not any(r["method"] == m and r["task"] == t for r in rows):
                 continue
-            last = np.array([_median_curve(rows, m, t, p, prints)[-1] for p in range(n_plants)])
+            curves = np.array([_median_curve(rows, m, t, p, prints) for p in range(n_plants)])  # (plants, prints)
+            last = curves[:, -1]
             k5 = min(5, prints)
             at5 = np.array([_median_curve(rows, m, t, p, prints)[k5 - 1] for p in range(n_plants)])
             rew = np.array([_median_curve(rows, m, t, p, prints, "reward_mean")[-1] for p in range(n_plants)])
@@ -244,6 +247,8 @@ def summarise(rows: list[dict], tasks: list[str], n_plants: int, prints: int) ->
             ok = np.isfinite(ff)  # plants where the feedforward print did not fail (a method failing counts as not halved)
             per[m] = {
                 "dev_mean_mm_last": last.tolist(), f"dev_mean_mm_print{k5}": at5.tolist(),
+                "median_all_plants_by_print": np.median(np.where(np.isnan(curves), np.inf, curves), axis=0).tolist(),
+                "failed_plants_by_print": np.isnan(curves).sum(axis=0).tolist(),
                 "change_vs_feedforward_last": (last / ff - 1).tolist(),
                 "plants_halved_fraction": float(np.mean(last[ok] <= 0.5 * ff[ok])) if ok.any() else None,
                 "plants_compared": int(ok.sum()),
@@ -307,6 +312,20 @@ def plot(path: Path, rows: list[dict], tasks: list[str], n_plants: int, prints: 
     plt.close(fig)
 
 
+def json_row(row: dict) -> dict:
+    """A results.json row: its numbers to 7 significant digits (a float32 print's precision)."""
+    return {k: float(f"{v:.7g}") if isinstance(v, float) else v for k, v in finite_or_null(row).items()}
+
+
+def write_results(path: Path, result: dict):
+    """results.json: the header indented, one line per row (`json_row`; rows name their plant by
+    index into "plants"); NaN written as null."""
+    result = finite_or_null(result)
+    head = json.dumps({k: v for k, v in result.items() if k != "rows"}, indent=1)
+    rows = ",\n".join("  " + json.dumps(json_row(r)) for r in result.get("rows", []))
+    path.write_text(head[:-2] + ',\n "rows": [\n' + rows + "\n ]\n}\n")
+
+
 def merge(cfg: EvalConfig, out_dir: Path) -> dict:
     """One results.json from runs of the same evaluation over different tasks (e.g. split over
     two device calls): their rows and walls joined, the summary and the plot made anew."""
@@ -321,11 +340,12 @@ def merge(cfg: EvalConfig, out_dir: Path) -> dict:
     tasks = list(dict.fromkeys(r["task"] for r in rows))
     n_plants, prints = first["config"]["plants"], first["config"]["prints"]
     result = first | {"command": " && ".join(p["command"] for p in parts), "merged_from": list(cfg.merge),
+                      "parts": [{k: p.get(k) for k in ("command", "machine", "config", "wall_s_total")} for p in parts],
                       "wall_s": {k: v for p in parts for k, v in p["wall_s"].items()},
                       "wall_s_total": sum(p["wall_s_total"] for p in parts),
                       "pretrained": {k: v for p in parts for k, v in p["pretrained"].items()},
                       "tasks_done": tasks, "summary": summarise(rows, tasks, n_plants, prints), "rows": rows}
-    (out_dir / "results.json").write_text(json.dumps(finite_or_null(result), indent=1))
+    write_results(out_dir / "results.json", result)
     plot(out_dir / "settled_deviation.png", rows, tasks, n_plants, prints)
     print(f"[evaluate] merged {len(parts)} runs ({', '.join(tasks)}); wrote {out_dir / 'results.json'}")
     return result
@@ -342,7 +362,7 @@ def save(cfg: EvalConfig, out_dir: Path, rows: list, names: list, meta: dict, wa
         "pretrained": meta, "wall_s": walls, "wall_s_total": time.time() - t_start,
         "tasks_done": names, "summary": summarise(rows, names, cfg.plants, cfg.prints), "rows": rows,
     }
-    (out_dir / "results.json").write_text(json.dumps(finite_or_null(result), indent=1))
+    write_results(out_dir / "results.json", result)
     return result
 
 

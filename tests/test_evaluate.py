@@ -66,7 +66,10 @@ def test_every_method_has_a_row_for_every_plant_and_print(result, tiny):
         got = {(r["plant"], r["print"]) for r in rows if r["method"] == m}
         assert got == {(p, k) for p in range(cfg.plants) for k in range(1, cfg.prints + 1)}, m
     saved = json.loads((d / "eval" / "results.json").read_text())
-    assert saved["rows"] == evaluate.finite_or_null(rows) and "machine" in saved and "command" in saved
+    assert saved["rows"] == [evaluate.json_row(r) for r in rows] and "machine" in saved and "command" in saved
+    for a, b in zip(saved["rows"], rows):
+        if b["dev_mean_mm"] is not None and np.isfinite(b["dev_mean_mm"]):
+            np.testing.assert_allclose(a["dev_mean_mm"], b["dev_mean_mm"], rtol=1e-6)
     assert (d / "eval" / "settled_deviation.png").stat().st_size > 10_000
     assert set(saved["summary"]["tiny_line"]["methods"]) >= {"ilc", "ddpg_noise_free", "ddpg_ctx"}
 
@@ -247,3 +250,19 @@ def test_a_widened_action_space_stays_within_the_safety_layers_limits():
     assert float(slowest[2]) == pytest.approx(0.4 * env.ve)
     with pytest.raises(ValueError, match="v_min"):
         task.env(v_min_frac=0.005)  # 0.065 mm/s: below the workspace's slowest move
+
+
+def test_summary_ranks_a_failed_print_worst():
+    """The per-print median is over every plant, a failed print (all seeds diverged) ranked worst,
+    so it does not move with which plants happened to fail."""
+    def row(plant, k, dev, diverged=False, seed=0):
+        return {"method": "feedforward", "task": "t", "plant": plant, "seed": seed, "print": k,
+                "dev_mean_mm": dev, "dev_max_mm": dev, "reward_mean": 0.5, "reward_final": 0.5, "diverged": diverged}
+    rows = [row(0, 1, 9.0, diverged=True), row(1, 1, 1.0), row(2, 1, 2.0)]
+    rows += [row(0, 2, 0.5), row(1, 2, 1.0), row(2, 2, 2.0, diverged=True)]
+    ff = evaluate.summarise(rows, ["t"], n_plants=3, prints=2)["t"]["methods"]["feedforward"]
+    assert ff["median_all_plants_by_print"] == [2.0, 1.0]  # [1, 2, worst] and [0.5, 1, worst]
+    assert ff["failed_plants_by_print"] == [1, 1]
+    rows4 = rows[:3] + [row(3, 1, 3.0, diverged=True)] + [r | {"print": 2} for r in rows[:3]] + [row(3, 2, 3.0, True)]
+    ff4 = evaluate.summarise(rows4, ["t"], n_plants=4, prints=2)["t"]["methods"]["feedforward"]
+    assert evaluate.finite_or_null(ff4["median_all_plants_by_print"]) == [None, None]  # the median plant failed
