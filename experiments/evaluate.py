@@ -149,6 +149,17 @@ def heldout(n: int, nominal_pla):
     return vals, jax.tree_util.tree_map(lambda *x: jnp.stack([jnp.asarray(v, jnp.float32) for v in x]), *plas)
 
 
+def context_coverage_note(task_name: str, pretrain_meta: dict, prints: int) -> str | None:
+    """A warning when the pre-trained ddpg_ctx saw fewer prints of a plant than the evaluation
+    makes: from the next print on, its context (the last print's corrections and reading) comes
+    from further along a plant's prints than anything it was trained on."""
+    seen = pretrain_meta.get("prints_per_plant")
+    if seen is None or seen >= prints:
+        return None
+    return (f"{task_name}: the pre-trained ddpg_ctx saw at most {seen} prints of a plant; from print {seen + 1} of "
+            f"{prints} on its context is outside its training (pre-train with --prints-per-plant {prints})")
+
+
 def make_learners(case: Case, cfg: EvalConfig, pretrained_state=None) -> tuple[dict, dict]:
     """(name -> Learner, name -> seeds) of the configured learner methods and the headroom search."""
     lrn = {m: LEARNERS[m](case, pretrained_state) for m in cfg.methods if m in LEARNERS}
@@ -383,7 +394,12 @@ def run(cfg: EvalConfig) -> dict:
         if cfg.pretrained is not None and "ddpg_ctx" in cfg.methods:
             state, m = pretrain.load(Path(cfg.pretrained) / task.name, env)
             meta[task.name] = {"pretrained": str(Path(cfg.pretrained) / task.name),
-                               "pretrain_plants": m.get("plants"), "pretrain_rounds": m.get("rounds")}
+                               "pretrain_plants": m.get("plants"), "pretrain_rounds": m.get("rounds"),
+                               "pretrain_prints_per_plant": m.get("prints_per_plant")}
+            note = context_coverage_note(task.name, m, cfg.prints)
+            if note:
+                meta[task.name]["note"] = note
+                print(f"[evaluate] warning: {note}", flush=True)
         vals, plas = heldout(cfg.plants, nominal.pla)
         lrn, seeds = make_learners(case, cfg, state)
         sc = env.sim_config

@@ -2,7 +2,7 @@
 (`fp_jax.learn.pretrain`; never the held-out plants), one policy per task, for the evaluation
 (`python -m experiments.evaluate --pretrained <this run directory>`).
 
-    python -m experiments.pretrain --plants 256 --rounds 20 [--curve-points FILE]   # a GPU job
+    python -m experiments.pretrain --plants 256 --rounds 40 [--curve-points FILE]   # a GPU job
     python -m experiments.pretrain --quick                                           # machinery check (CPU)
 
 Writes <run dir>/<task>/ (a checkpoint of the learner, with its training history) and
@@ -35,8 +35,8 @@ class PretrainRunConfig:
     tasks: tuple[str, ...] = ("straight_line", "semicircle", "s_curve")  # built-in curves
     curve_points: str | None = None  # a CSV of (x, z) points (m) as a further task
     plants: int = 256  # training plants printed in parallel per round
-    prints_per_plant: int = 5  # prints of a plant in a row before new plants are drawn
-    rounds: int = 20  # rounds of prints (plants x rounds prints per task)
+    prints_per_plant: int = 10  # prints of a plant in a row before new plants are drawn (as experiments.evaluate's prints)
+    rounds: int = 40  # rounds of prints (plants x rounds prints per task)
     updates_per_round: int = 400  # DDPG updates after each round
     n_steps: int = 10  # as experiments.evaluate
     settle_s: float = 6.0  # as experiments.evaluate

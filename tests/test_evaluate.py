@@ -266,3 +266,12 @@ def test_summary_ranks_a_failed_print_worst():
     rows4 = rows[:3] + [row(3, 1, 3.0, diverged=True)] + [r | {"print": 2} for r in rows[:3]] + [row(3, 2, 3.0, True)]
     ff4 = evaluate.summarise(rows4, ["t"], n_plants=4, prints=2)["t"]["methods"]["feedforward"]
     assert evaluate.finite_or_null(ff4["median_all_plants_by_print"]) == [None, None]  # the median plant failed
+
+
+def test_a_pretraining_shorter_than_the_evaluation_is_named():
+    """ddpg_ctx's context after print k comes from k prints of one plant: a policy pre-trained on
+    fewer prints per plant than the evaluation makes is flagged, naming the flag that fixes it."""
+    note = evaluate.context_coverage_note("line", {"prints_per_plant": 5}, prints=10)
+    assert "print 6 of 10" in note and "--prints-per-plant 10" in note
+    assert evaluate.context_coverage_note("line", {"prints_per_plant": 10}, prints=10) is None
+    assert evaluate.context_coverage_note("line", {}, prints=10) is None
