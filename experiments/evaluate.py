@@ -31,8 +31,8 @@ import dataclasses
 import itertools
 import json
 import time
+from collections.abc import Callable
 from pathlib import Path
-from typing import Callable
 
 import jax
 import jax.numpy as jnp
@@ -184,7 +184,7 @@ def protocol_rows(name: str, method, case: Case, task_name: str, vals: list, pla
             recs = method(case, printer, cfg.prints, jax.random.fold_in(jax.random.PRNGKey(cfg.seed), 1000 * p + s))
             for k, r in enumerate(recs):
                 m = jax.device_get(rounds.record_metrics(r))
-                rows.append(_row(name, task_name, p, s, k, vals, lambda key: m[key]))
+                rows.append(_row(name, task_name, p, s, k, lambda key: m[key]))
         last = [f"{r['dev_mean_mm']:.2f}" if not r["diverged"] else "diverged" for r in rows if r["plant"] == p]
         print(f"[{task_name}] {name}: plant {p + 1}/{len(vals)} ({time.time() - t0:.0f} s): settled deviation (mm) "
               f"by print {' -> '.join(last)}", flush=True)
@@ -193,14 +193,14 @@ def protocol_rows(name: str, method, case: Case, task_name: str, vals: list, pla
     return rows
 
 
-def _row(label, task_name, p, s, k, vals, at) -> dict:
+def _row(label, task_name, p, s, k, at) -> dict:
     return {"method": label, "task": task_name, "plant": p, "seed": s, "print": k + 1,
             "dev_mean_mm": 1e3 * float(at("dev_mean_m")), "dev_max_mm": 1e3 * float(at("dev_max_m")),
             "reward_mean": float(at("reward_mean")), "reward_final": float(at("reward_final")),
             "diverged": bool(at("diverged")), "split": "heldout"}
 
 
-def case_rows(task_name: str, vals: list, out: dict, lrn: dict) -> list[dict]:
+def case_rows(task_name: str, out: dict, lrn: dict) -> list[dict]:
     """results.json rows of one task from `rounds.run_rounds`' output."""
     rows = []
     for name, res in out.items():
@@ -215,7 +215,7 @@ def case_rows(task_name: str, vals: list, out: dict, lrn: dict) -> list[dict]:
             dev = res[pre + "dev_mean_m"]
             K, P, S = dev.shape[:3]
             for p, s, k in itertools.product(range(P), range(S), range(K)):
-                rows.append(_row(label, task_name, p, s, k, vals, lambda m, i=(k, p, s): np.ravel(res[pre + m][i])[0]))
+                rows.append(_row(label, task_name, p, s, k, lambda m, i=(k, p, s): np.ravel(res[pre + m][i])[0]))
     return rows
 
 
@@ -411,13 +411,16 @@ def run(cfg: EvalConfig) -> dict:
         res = rounds.run_rounds(env, nominal, plas, lrn, seeds, cfg.prints, jax.random.PRNGKey(cfg.seed),
                                 tag=task.name)
         walls[task.name] = time.time() - t0
-        rows += case_rows(task.name, vals, res, lrn)
+        rows += case_rows(task.name, res, lrn)
         done = [t.name for t in tasks if t.name in walls]
         for m in cfg.methods:
             if m not in LEARNERS:
                 save(cfg, out_dir, rows, done, meta, walls, t_start)
-                rows += protocol_rows(m, PROTOCOL_METHODS[m], case, task.name, vals, plas, cfg,
-                                      on_plant=lambda part: save(cfg, out_dir, rows + part, done, meta, walls, t_start))
+
+                def keep(part, rows=rows, done=done):  # a run stopped part-way keeps the plants done
+                    save(cfg, out_dir, rows + part, done, meta, walls, t_start)
+
+                rows += protocol_rows(m, PROTOCOL_METHODS[m], case, task.name, vals, plas, cfg, on_plant=keep)
         result = save(cfg, out_dir, rows, done, meta, walls, t_start)
     names = [t.name for t in tasks]
     summary = result["summary"]

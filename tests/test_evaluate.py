@@ -105,9 +105,11 @@ def test_batched_rows_equal_the_method_protocol(result, tiny, monkeypatch):
         return records[-1]
 
     monkeypatch.setattr(methods, "Printer", RecordingPrinter)
+    kept = []  # the rows handed on after each plant (what a run stopped part-way has saved)
     rows = evaluate.protocol_rows("ilc_protocol", recording, case, "tiny_line", vals, plas,
-                                  dataclasses.replace(cfg, seeds=1))
+                                  dataclasses.replace(cfg, seeds=1), on_plant=lambda part: kept.append(list(part)))
     assert [(r["plant"], r["print"]) for r in rows] == [(p, k) for p in range(cfg.plants) for k in range(1, cfg.prints + 1)]
+    assert [len(k) for k in kept] == [cfg.prints * (p + 1) for p in range(cfg.plants)] and kept[-1] == rows
     got = np.array([r["dev_mean_mm"] for r in rows]).reshape(cfg.plants, cfg.prints)
     want = np.array([[r["dev_mean_mm"] for r in result["rows"] if r["method"] == "ilc" and r["plant"] == p]
                      for p in range(cfg.plants)])
