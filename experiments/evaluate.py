@@ -329,18 +329,30 @@ def json_row(row: dict) -> dict:
 
 
 def write_results(path: Path, result: dict):
-    """results.json: the header indented, one line per row (`json_row`; rows name their plant by
-    index into "plants"); NaN written as null."""
+    """results.json: the header indented, then the rows as a table, "row_fields" naming the columns
+    and one line per row (`json_row`; rows name their plant by index into "plants"); NaN written
+    as null. `read_results` gives the rows back as dicts."""
     result = finite_or_null(result)
-    head = json.dumps({k: v for k, v in result.items() if k != "rows"}, indent=1)
-    rows = ",\n".join("  " + json.dumps(json_row(r)) for r in result.get("rows", []))
-    path.write_text(head[:-2] + ',\n "rows": [\n' + rows + "\n ]\n}\n")
+    rows = [json_row(r) for r in result.get("rows", [])]
+    fields = list(rows[0]) if rows else []
+    head = json.dumps({k: v for k, v in result.items() if k != "rows"} | {"row_fields": fields}, indent=1)
+    body = ",\n".join("  " + json.dumps([r.get(f) for f in fields]) for r in rows)
+    path.write_text(head[:-2] + ',\n "rows": [\n' + body + "\n ]\n}\n")
+
+
+def read_results(path) -> dict:
+    """A results.json (`write_results`'s table, or rows already written as dicts) with its rows as dicts."""
+    result = json.loads(Path(path).read_text())
+    fields = result.pop("row_fields", None)
+    if fields is not None:
+        result["rows"] = [dict(zip(fields, r)) for r in result["rows"]]
+    return result
 
 
 def merge(cfg: EvalConfig, out_dir: Path) -> dict:
     """One results.json from runs of the same evaluation over different tasks (e.g. split over
     two device calls): their rows and walls joined, the summary and the plot made anew."""
-    parts = [json.loads(Path(f).read_text()) for f in cfg.merge]
+    parts = [read_results(f) for f in cfg.merge]
     first = parts[0]
     for p in parts[1:]:
         same = {k: p["config"][k] for k in ("plants", "prints", "seeds", "headroom_pop", "n_steps", "correction_m")}

@@ -65,7 +65,7 @@ def test_every_method_has_a_row_for_every_plant_and_print(result, tiny):
     for m in want:
         got = {(r["plant"], r["print"]) for r in rows if r["method"] == m}
         assert got == {(p, k) for p in range(cfg.plants) for k in range(1, cfg.prints + 1)}, m
-    saved = json.loads((d / "eval" / "results.json").read_text())
+    saved = evaluate.read_results(d / "eval" / "results.json")
     assert saved["rows"] == [evaluate.json_row(r) for r in rows] and "machine" in saved and "command" in saved
     for a, b in zip(saved["rows"], rows):
         if b["dev_mean_mm"] is not None and np.isfinite(b["dev_mean_mm"]):
