@@ -251,7 +251,7 @@ def summarise(rows: list[dict], tasks: list[str], n_plants: int, prints: int) ->
             curves = np.array([_median_curve(rows, m, t, p, prints) for p in range(n_plants)])  # (plants, prints)
             last = curves[:, -1]
             k5 = min(5, prints)
-            at5 = np.array([_median_curve(rows, m, t, p, prints)[k5 - 1] for p in range(n_plants)])
+            at5 = curves[:, k5 - 1]
             rew = np.array([_median_curve(rows, m, t, p, prints, "reward_mean")[-1] for p in range(n_plants)])
             sag = ff >= 2.0
             reach = head <= 1.0
@@ -332,10 +332,10 @@ def write_results(path: Path, result: dict):
     """results.json: the header indented, then the rows as a table, "row_fields" naming the columns
     and one line per row (`json_row`; rows name their plant by index into "plants"); NaN written
     as null. `read_results` gives the rows back as dicts."""
-    result = finite_or_null(result)
     rows = [json_row(r) for r in result.get("rows", [])]
     fields = list(rows[0]) if rows else []
-    head = json.dumps({k: v for k, v in result.items() if k != "rows"} | {"row_fields": fields}, indent=1)
+    head = json.dumps(finite_or_null({k: v for k, v in result.items() if k != "rows"}) | {"row_fields": fields},
+                      indent=1)
     body = ",\n".join("  " + json.dumps([r.get(f) for f in fields]) for r in rows)
     path.write_text(head[:-2] + ',\n "rows": [\n' + body + "\n ]\n}\n")
 
